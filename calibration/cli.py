@@ -40,8 +40,10 @@ def add_calibrate_parser(subparsers: argparse._SubParsersAction) -> argparse.Arg
         help="T-pose calibration: device roles, your body size, device-to-joint offsets",
         description="Stand in a T-pose (arms straight out to the sides, feet hip-width apart, looking ahead) "
         "and press a controller's trigger (or Enter, or wait for --countdown). The devices are averaged "
-        "over half a second; roles, your dimensions and every device's offset to its joint are written "
-        "to the calibration file. An existing file is replaced only when calibration succeeds.",
+        "over half a second. Then, arms still out, nod and shake your head and roll both wrists for "
+        "2.5 s (the pivot step, which measures where your head and wrists are; --no-pivot skips it). "
+        "Roles, your dimensions and every device's offset to its joint are written to the calibration "
+        "file. An existing file is replaced only when calibration succeeds.",
     )
     p.add_argument("--log", metavar="LOG", default=None, help="calibrate on a recorded pose log instead of live SteamVR")
     p.add_argument("--out", metavar="FILE", default=None,
@@ -57,6 +59,10 @@ def add_calibrate_parser(subparsers: argparse._SubParsersAction) -> argparse.Arg
     p.add_argument("--force", action="store_true",
                    help="accept a pose that fails the T-pose or stillness checks (warnings instead of errors)")
     p.add_argument("--window", type=float, default=0.5, metavar="S", help="seconds averaged (default 0.5)")
+    p.add_argument("--pivot", type=float, default=2.5, metavar="S",
+                   help="seconds of the pivot step after the T-pose (default 2.5)")
+    p.add_argument("--no-pivot", action="store_true",
+                   help="skip the pivot step: typical headset and controller mounts are assumed (less accurate)")
     p.add_argument("--timeout", type=float, default=None, metavar="S",
                    help="give up when no trigger comes within S seconds")
     return p
@@ -104,6 +110,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
         height=args.height,
         arm_span=args.arm_span,
         force=args.force,
+        pivot_s=0.0 if getattr(args, "no_pivot", False) else max(0.0, getattr(args, "pivot", 2.5)),
     )
     try:
         res = CalibrationSession(backend, cfg, report=say).run()

@@ -19,6 +19,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 
+import numpy as np
+
 from tracker_daemon.backends.base import DeviceBackend, FrameSample
 
 from calibration import solver
@@ -45,6 +47,9 @@ class SessionConfig:
     height: float | None = None
     arm_span: float | None = None
     force: bool = False
+    # The pivot step (calibration/pivot.py): right after the still stretch, this long of nodding
+    # and shaking the head and rolling the wrists, arms still out. 0 skips it.
+    pivot_s: float = 2.5
 
 
 class _EnterKey:
@@ -97,6 +102,7 @@ class CalibrationSession:
         self.sleep = sleep
         self.frames_read = 0
         self.window: list[FrameSample] = []  # the frames the calibration used
+        self.pivot_frames = 0  # frames of the pivot step
 
     def _poll(self) -> FrameSample | None:
         f = self.backend.poll()
@@ -182,8 +188,9 @@ class CalibrationSession:
                 devices, still = solver.average_devices(win)
                 if devices and still.is_still(cfg.max_motion_m, cfg.max_motion_deg):
                     self.window = win
+                    pivots = self._pivot_step(end, [f for f in frames if f.t > end], ended)
                     return solver.solve(devices, overrides=cfg.overrides, height=cfg.height,
-                                        arm_span=cfg.arm_span, force=cfg.force)
+                                        arm_span=cfg.arm_span, force=cfg.force, pivot_frames=pivots)
                 if devices:
                     w = still.worst()
                     if worst is None or w[1] < worst[1]:
@@ -209,10 +216,34 @@ class CalibrationSession:
         )
 
 
+    def _pivot_step(self, t_start: float, frames: list[FrameSample], ended: bool) -> dict[str, np.ndarray] | None:
+        """Device matrices by serial over the pivot step (``pivot_s`` from ``t_start``); None
+        when the step is off. Frames already read after the still stretch come first."""
+        cfg = self.config
+        if cfg.pivot_s <= 0:
+            return None
+        self.report(f"got the T-pose; now, arms still out, nod and shake your head and roll both wrists "
+                    f"for {cfg.pivot_s:g} s")
+        t_end = t_start + cfg.pivot_s
+        while not ended and (not frames or frames[-1].t < t_end):
+            f = self._poll()
+            if f is None:
+                break
+            frames.append(f)
+        by_serial: dict[str, list[np.ndarray]] = {}
+        for f in frames:
+            if f.t > t_end:
+                break
+            for d in f.devices:
+                if d.ok and d.device_class in solver.TRACKED_CLASSES:
+                    by_serial.setdefault(d.serial, []).append(np.asarray(d.matrix, dtype=float))
+        self.pivot_frames = len([f for f in frames if f.t <= t_end])
+        self.report("done")
+        return {k: np.array(v) for k, v in by_serial.items()}
+
+
 def format_report(res: CalibrationResult) -> list[str]:
     """A few lines for the user: dimensions, roles with serials, offsets, warnings."""
-    import numpy as np
-
     from tracker_daemon.kinematics import quat
 
     d = res.dimensions
@@ -228,6 +259,7 @@ def format_report(res: CalibrationResult) -> list[str]:
         lines.append(
             f"  {role:<9} {dev.device_class:<14} {dev.serial:<16} -> {solver.ROLE_JOINT[role]:<9} "
             f"offset {np.linalg.norm(t) * 100:4.1f} cm, {np.degrees(quat.angle(q)):5.1f} deg"
+            + (" (pivot)" if role in res.pivots and res.pivots[role].ok else "")
         )
     lines.extend(f"warning: {w}" for w in res.warnings)
     return lines

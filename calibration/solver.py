@@ -20,7 +20,12 @@ The method (docs/calibration.md):
    proportions near the canonical ones (and within +-15 %), the facing near
    the HMD's yaw; ``--height`` / ``--arm-span`` add tight terms. The facing
    is found by a 1-D search around the HMD's yaw.
-3. **Offsets.** The avatar's T-pose placed there gives every sparse joint's
+3. **Pivots** (optional, calibration/pivot.py). After the still T-pose the user
+   nods and shakes the head and rolls the wrists; the point of the headset and of
+   each controller that stays put is its joint, measured. Where a pivot fit is
+   good it replaces the typical mount in step 2 (a tight term) and gives that
+   device's offset translation directly; where it is not, the typical mount stays.
+4. **Offsets.** The avatar's T-pose placed there gives every sparse joint's
    world pose; a device's offset is ``inverse(device pose) x joint pose``. A
    real user's T-pose is never exactly the avatar's; the offset absorbs it.
 
@@ -33,6 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from calibration.pivot import PIVOT_ROLES, Pivot, fit_pivot
 from tracker_daemon.backends.base import FrameSample
 from tracker_daemon.kinematics import quat
 from tracker_daemon.kinematics.skeleton import JOINT_INDEX as JI
@@ -70,6 +76,7 @@ PROPORTION_BOUNDS = (0.85, 1.15)
 FLOOR_SIGMA_M = 0.01
 HMD_YAW_SIGMA_DEG = 2.0
 FLAG_SIGMA_M = 1e-4  # --height / --arm-span: as good as exact
+PIVOT_SIGMA_M = 0.004  # a measured pivot's mount, per axis
 
 # Typical mounts: where a device sits in its joint's frame (T-pose: +X the avatar's left, +Y up, +Z forward),
 # mean and spread (m). Left/right mirror in x.
@@ -151,6 +158,7 @@ class CalibrationResult:
     offsets: dict[str, tuple[np.ndarray, np.ndarray]]  # role -> (translation (3,), rotation (4,)), device-to-joint
     residuals: dict[str, float]  # role -> |device - predicted device| (m), a mount far from typical
     warnings: list[str] = field(default_factory=list)
+    pivots: dict[str, Pivot] = field(default_factory=dict)  # role -> pivot fit (used where .ok)
 
     def to_calibration(self, created: str = ""):
         from calibration.apply import Calibration, DeviceOffset
@@ -424,21 +432,24 @@ class _Fit:
 
 
 def _solve(dev_local: dict[str, np.ndarray], yaw: float, yaw_hmd: float, height: float | None,
-           arm_span: float | None, fixed: dict[int, float]) -> _Fit:
+           arm_span: float | None, fixed: dict[int, float],
+           mounts: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> _Fit:
     """Weighted linear least squares for x = (r'x, r'y, r'z, s, a, l) at one yaw.
 
-    ``dev_local``: device positions rotated into the yaw frame (R_yaw^T p)."""
+    ``dev_local``: device positions rotated into the yaw frame (R_yaw^T p); ``mounts``:
+    measured mounts (mean, sigma) in that frame replacing the typical ones, by role."""
     rows, rhs = [], []
+    mounts = mounts or {}
     # The floor: y = 0 in the world, and rotating about Y keeps y.
     for role in ROLES:
-        sig = MOUNT_SIGMA[role]
+        mean, sig = mounts.get(role, (MOUNT_MEAN[role], MOUNT_SIGMA[role]))
         B = _BASIS[role]
         for k in range(3):
             row = np.zeros(6)
             row[k] = 1.0
             row[3:] = B[k]
             rows.append(row / sig[k])
-            rhs.append((dev_local[role][k] - MOUNT_MEAN[role][k]) / sig[k])
+            rhs.append((dev_local[role][k] - mean[k]) / sig[k])
     # A rough scale for the relative sigmas.
     s0 = max(dev_local["Head"][1] - MOUNT_MEAN["Head"][1], 0.5) / (ANKLE_HEIGHT + _HEAD_Y[0] - _ANKLE_Y[0])
     # Feet on the floor: ankle y = ANKLE_HEIGHT * s.
@@ -483,40 +494,50 @@ def _solve(dev_local: dict[str, np.ndarray], yaw: float, yaw_hmd: float, height:
     return _Fit(x=x, cost=float(r @ r + dyaw * dyaw))
 
 
-def _fit_at(devs: dict[str, DevicePose], yaw: float, yaw_hmd: float, height, arm_span, fixed) -> _Fit:
+def _fit_at(devs: dict[str, DevicePose], yaw: float, yaw_hmd: float, height, arm_span, fixed,
+            mounts_world: dict[str, np.ndarray]) -> _Fit:
     qi = quat.conj(quat.from_yaw(np.array(yaw)))
     local = {r: quat.rotate(qi, d.position) for r, d in devs.items()}
-    return _solve(local, yaw, yaw_hmd, height, arm_span, fixed)
+    sig = np.full(3, PIVOT_SIGMA_M)
+    mounts = {r: (quat.rotate(qi, m), sig) for r, m in mounts_world.items()}
+    return _solve(local, yaw, yaw_hmd, height, arm_span, fixed, mounts)
 
 
 def fit_body(devs: dict[str, DevicePose], height: float | None = None, arm_span: float | None = None,
-             search_deg: float = 20.0) -> tuple[np.ndarray, float, float, float, float, list[str]]:
-    """The T-pose under the user: (root (3,), yaw, s, a, l, warnings)."""
+             search_deg: float = 20.0, pivots: dict[str, Pivot] | None = None,
+             ) -> tuple[np.ndarray, float, float, float, float, list[str]]:
+    """The T-pose under the user: (root (3,), yaw, s, a, l, warnings). ``pivots``: good
+    pivot fits by role; their joints replace the typical mounts."""
     yaw_hmd = facing_of_hmd(devs["Head"])
     warnings: list[str] = []
     fixed: dict[int, float] = {}
+    # A pivot puts the joint at device x pivot: the device sits at joint - R_device . pivot.
+    mounts_world = {r: -quat.rotate(devs[r].rotation, p.local) for r, p in (pivots or {}).items() if p.ok}
+
+    def fit_yaw(y: float, fixed: dict[int, float]) -> _Fit:
+        return _fit_at(devs, y, yaw_hmd, height, arm_span, fixed, mounts_world)
 
     def search(fixed: dict[int, float]) -> tuple[float, _Fit]:
         grid = yaw_hmd + np.radians(np.arange(-search_deg, search_deg + 1e-9, 1.0))
-        fits = [_fit_at(devs, y, yaw_hmd, height, arm_span, fixed) for y in grid]
+        fits = [fit_yaw(y, fixed) for y in grid]
         k = int(np.argmin([f.cost for f in fits]))
         # Golden-section refinement around the best grid point.
         lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
         g = (np.sqrt(5) - 1) / 2
         c, d = hi - g * (hi - lo), lo + g * (hi - lo)
-        fc = _fit_at(devs, c, yaw_hmd, height, arm_span, fixed).cost
-        fd = _fit_at(devs, d, yaw_hmd, height, arm_span, fixed).cost
+        fc = fit_yaw(c, fixed).cost
+        fd = fit_yaw(d, fixed).cost
         for _ in range(30):
             if fc < fd:
                 hi, d, fd = d, c, fc
                 c = hi - g * (hi - lo)
-                fc = _fit_at(devs, c, yaw_hmd, height, arm_span, fixed).cost
+                fc = fit_yaw(c, fixed).cost
             else:
                 lo, c, fc = c, d, fd
                 d = lo + g * (hi - lo)
-                fd = _fit_at(devs, d, yaw_hmd, height, arm_span, fixed).cost
+                fd = fit_yaw(d, fixed).cost
         y = 0.5 * (lo + hi)
-        return y, _fit_at(devs, y, yaw_hmd, height, arm_span, fixed)
+        return y, fit_yaw(y, fixed)
 
     yaw, fit = search(fixed)
     # Limb proportions within bounds: clamp and solve again with them fixed.
@@ -596,9 +617,28 @@ def check_tpose(roles: dict[str, DevicePose], yaw: float) -> list[str]:
 # ----------------------------------------------------------------------------- all of it
 
 
+def fit_pivots(roles: dict[str, DevicePose], pivot_frames: dict[str, np.ndarray] | None) -> tuple[dict[str, Pivot], list[str]]:
+    """Pivot fits of the headset and controllers from their poses (serial -> (N, 3, 4)) during
+    the pivot step, and a warning for each that cannot be used."""
+    if pivot_frames is None:
+        return {}, []
+    pivots, warnings = {}, []
+    for role in PIVOT_ROLES:
+        dev = roles[role]
+        piv = fit_pivot(pivot_frames.get(dev.serial, np.zeros((0, 3, 4))), role)
+        pivots[role] = piv
+        if not piv.ok:
+            what = "wrist" if role != "Head" else "head"
+            warnings.append(f"{ROLE_TEXT[role]} ({dev.serial}): {what} pivot not used, {piv.problem}; "
+                            f"a typical mount is assumed instead")
+    return pivots, warnings
+
+
 def solve(devices: dict[str, DevicePose], overrides: dict[str, str] | None = None, height: float | None = None,
-          arm_span: float | None = None, force: bool = False) -> CalibrationResult:
-    """Calibrate from averaged T-pose device poses (by serial).
+          arm_span: float | None = None, force: bool = False,
+          pivot_frames: dict[str, np.ndarray] | None = None) -> CalibrationResult:
+    """Calibrate from averaged T-pose device poses (by serial), and optionally the device
+    poses of the pivot step (serial -> (N, 3, 4) matrices; see calibration/pivot.py).
 
     ``force`` turns failed T-pose checks into warnings."""
     roles, warnings = assign_roles(devices, overrides)
@@ -612,7 +652,9 @@ def solve(devices: dict[str, DevicePose], overrides: dict[str, str] | None = Non
         if not force:
             raise CalibrationError("not a T-pose: " + "; ".join(problems) + " (or --force)")
         warnings.extend(f"not a T-pose: {p}" for p in problems)
-    root, yaw, s, a, l, w = fit_body(roles, height=height, arm_span=arm_span)
+    pivots, w = fit_pivots(roles, pivot_frames)
+    warnings.extend(w)
+    root, yaw, s, a, l, w = fit_body(roles, height=height, arm_span=arm_span, pivots=pivots)
     warnings.extend(w)
     skeleton = Skeleton(offsets=scaled_offsets(s, a, l))
     qy = quat.from_yaw(np.array(yaw))
@@ -624,7 +666,9 @@ def solve(devices: dict[str, DevicePose], overrides: dict[str, str] | None = Non
     for role, d in roles.items():
         j = JI[ROLE_JOINT[role]]
         qd_inv = quat.conj(d.rotation)
-        t = quat.rotate(qd_inv, jpos[j] - d.position)
+        piv = pivots.get(role)
+        # A measured pivot is the joint itself; elsewhere the placed skeleton's joint.
+        t = piv.local.copy() if piv is not None and piv.ok else quat.rotate(qd_inv, jpos[j] - d.position)
         q = quat.normalize(quat.mul(qd_inv, jrot[j]))
         offsets[role] = (t, q if q[0] >= 0 else -q)
         pred = jpos[j] + quat.rotate(qy, MOUNT_MEAN[role])
@@ -650,4 +694,5 @@ def solve(devices: dict[str, DevicePose], overrides: dict[str, str] | None = Non
     return CalibrationResult(
         roles=roles, skeleton=skeleton, scales={"torso": s, "arms": a, "legs": l}, dimensions=dims, root=root,
         yaw=yaw, joint_positions=jpos, joint_rotations=jrot, offsets=offsets, residuals=residuals, warnings=warnings,
+        pivots=pivots,
     )

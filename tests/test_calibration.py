@@ -1,8 +1,8 @@
 """Walk-In-Avatar calibration on synthesized pose logs (tracker_daemon/synth.py).
 
 Accuracy is scored against the synth's ground truth (true mounts, true joints)
-over many seeds: random mounting, heights 1.5 to 1.95 m. Every bad input
-gets its message checked.
+over many seeds: random mounting, heights 1.5 to 1.95 m, a pivot step with the
+forearms, neck and chest swaying. Every bad input gets its message checked.
 """
 from __future__ import annotations
 
@@ -30,6 +30,7 @@ from tracker_daemon.synth import synth
 # calibration role -> synth role (synth names roles by their sparse joint)
 SYN = {r: solver.ROLE_JOINT[r] for r in solver.ROLES}
 N_SEEDS = 20
+CALIB_FRAMES = 300  # 5 s: the T-pose, the press at 1.5 s and the pivot step after it
 
 
 @pytest.fixture(scope="module")
@@ -113,19 +114,19 @@ def test_accuracy_over_seeds(synth_logs):
           f"max {t_err.max():.2f}, within 1.5 cm {np.mean(t_err <= 1.5) * 100:.0f}%; rotation max {r_err.max():.2f} deg; "
           f"sparse joints mean {np.mean(joint_err) * 100:.2f} cm, max {np.max(joint_max) * 100:.2f} cm; "
           f"height error max {np.max(np.abs(heights)) * 100:.1f} cm")
-    assert r_err.max() < 5.0
-    assert t_err.mean() < 1.5
-    assert np.percentile(t_err, 90) < 2.8
-    assert t_err.max() < 4.5
-    assert np.mean(joint_err) < 0.015
-    assert np.max(joint_max) < 0.05
-    assert np.max(np.abs(heights)) < 0.03
+    # The issue's targets: every offset within 1.5 cm and 5 degrees, the sparse joints within
+    # 2 cm through the whole motion (the pivot step measures the head and wrist joints).
+    assert r_err.max() <= 5.0
+    assert t_err.max() <= 1.5
+    assert np.max(joint_max) <= 0.02
+    assert np.mean(joint_err) < 0.01
+    assert np.max(np.abs(heights)) < 0.02
 
 
 def test_facing_any_yaw_and_no_controller_roles(synth_logs, tmp_path, walk_file):
     """The user may face any way in the room; controllers without a hand role go by side."""
     path, gt = synth_logs[4]
-    frames = read_poselog(path).frames
+    frames = read_poselog(path).frames[:CALIB_FRAMES]
     base = calibrate(frames)
     for deg in (90.0, -135.0, 180.0):
         R = quat.to_matrix(quat.from_yaw(np.radians(deg)))
@@ -136,7 +137,7 @@ def test_facing_any_yaw_and_no_controller_roles(synth_logs, tmp_path, walk_file)
             d.role = None
             return d
 
-        res = calibrate(edit(frames[:150], turn))
+        res = calibrate(edit(frames, turn))
         for role in solver.ROLES:
             assert res.roles[role].serial == serial_of(gt, role), (deg, role)
             assert np.linalg.norm(res.offsets[role][0] - base.offsets[role][0]) < 1e-3
@@ -146,7 +147,7 @@ def test_facing_any_yaw_and_no_controller_roles(synth_logs, tmp_path, walk_file)
 
 def test_flags_override_dimensions(synth_logs):
     path, gt = synth_logs[7]
-    frames = read_poselog(path).frames[:150]
+    frames = read_poselog(path).frames[:CALIB_FRAMES]
     res = calibrate(frames, height=gt.height)
     assert abs(res.dimensions["height"] - gt.height) < 0.005
     res = calibrate(frames, height=1.9)
@@ -158,6 +159,61 @@ def test_flags_override_dimensions(synth_logs):
     right = {serial_of(gt, r): r for r in ("LeftFoot", "RightFoot", "Hips")}
     res2 = calibrate(frames, overrides=right)
     assert {r: d.serial for r, d in res2.roles.items()} == {r: serial_of(gt, r) for r in solver.ROLES}
+
+
+# ----------------------------------------------------------------------------- pivot step
+
+
+def _turning_device(o: np.ndarray, c: np.ndarray, axes: list[np.ndarray], n: int = 150, amp_deg: float = 30.0):
+    """Poses (n, 3, 4) of a device turning about world point c, with the pivot at o in its frame."""
+    t = np.arange(n) / 60.0
+    q = quat.identity((n,))
+    for k, ax in enumerate(axes):
+        ang = np.radians(amp_deg) * np.sin(2 * np.pi * (0.6 + 0.37 * k) * t)
+        q = quat.mul(q, quat.from_axis_angle(np.broadcast_to(ax, (n, 3)), ang))
+    R = quat.to_matrix(q)
+    p = c - np.einsum("nij,j->ni", R, o)
+    return np.concatenate([R, p[:, :, None]], axis=2)
+
+
+def test_pivot_fit():
+    from calibration.pivot import fit_pivot
+
+    o, c = np.array([0.01, 0.03, 0.08]), np.array([0.5, 1.4, 0.2])
+    x, y = np.array([1.0, 0, 0]), np.array([0, 1.0, 0])
+    piv = fit_pivot(_turning_device(o, c, [x, y]), "LeftHand")
+    assert piv.ok, piv.problem
+    assert np.allclose(piv.local, o, atol=1e-9) and np.allclose(piv.world, c, atol=1e-9) and piv.rms_m < 1e-9
+    # Turning about one axis only leaves the pivot free along it.
+    assert "too little turning" in fit_pivot(_turning_device(o, c, [x]), "LeftHand").problem
+    # Waving from the elbow: a clean pivot, but 30 cm from the controller.
+    elbow = fit_pivot(_turning_device(np.array([0.0, 0.0, 0.3]), c, [x, y]), "LeftHand")
+    assert "30 cm from the device" in elbow.problem
+    rng = np.random.default_rng(0)
+    noisy = _turning_device(o, c, [x, y])
+    noisy[:, :, 3] += rng.normal(0, 0.03, (len(noisy), 3))  # the forearm flails as much as the hand turns
+    assert "did not turn about one point" in fit_pivot(noisy, "LeftHand").problem
+    assert "only 10 tracked frames" in fit_pivot(noisy[:10], "LeftHand").problem
+
+
+def test_without_pivot_step(tmp_path, walk_file, synth_logs):
+    """A log without the pivot step still calibrates, on typical mounts, and says so; --no-pivot skips it."""
+    p = tmp_path / "nopivot.jsonl.gz"
+    gt = synth(walk_file, p, seed=5, height=1.7, pivot_s=0, compresslevel=1)
+    res = calibrate(p)
+    assert not any(piv.ok for piv in res.pivots.values())
+    text = " | ".join(res.warnings)
+    for what in ("left-hand controller", "right-hand controller", "headset (HMD)"):
+        assert f"{what} ({serial_of(gt, {'left-hand controller': 'LeftHand', 'right-hand controller': 'RightHand', 'headset (HMD)': 'Head'}[what])}): " in text
+    assert "pivot not used" in text and "a typical mount is assumed instead" in text
+    for role in solver.ROLES:  # the typical-mount accuracy, not the pivot's
+        assert np.linalg.norm(res.offsets[role][0] - true_offset(gt, role)[0]) < 0.05
+    skipped = calibrate(synth_logs[5][0], pivot_s=0.0)
+    assert skipped.pivots == {} and not any("pivot" in w for w in skipped.warnings)
+    used = calibrate(synth_logs[5][0])
+    assert all(used.pivots[r].ok for r in ("Head", "LeftHand", "RightHand"))
+    err = lambda r: np.linalg.norm(r.offsets["LeftHand"][0] - true_offset(synth_logs[5][1], "LeftHand")[0])  # noqa: E731
+    assert err(used) < err(skipped)
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -245,7 +301,7 @@ def test_not_a_tpose(frames0, synth_logs):
 
 def test_user_moved(tmp_path, walk_file):
     p = tmp_path / "moved.jsonl"
-    synth(walk_file, p, seed=1, trigger_s=4.5, losses=False)  # the press comes in the middle of the walk
+    synth(walk_file, p, seed=1, trigger_s=4.5, pivot_s=0, losses=False)  # the press comes in the middle of the walk
     with pytest.raises(CalibrationError, match="you moved during calibration: device LHR-[0-9A-F]+ moved"):
         calibrate(p)
 

@@ -69,10 +69,22 @@ def test_mount_ranges(made):
 
 def test_tpose_prefix_and_trigger(made):
     out, gt, log = made
-    assert gt.motion_start == 180 and gt.tpose_end == 120
-    still = gt.local_rotations[: gt.tpose_end, 1:]
+    # Still T-pose, the press at 1.5 s, the pivot step from 1.85 s for 3 s, 0.1 s of T-pose, 1 s of blend.
+    assert log.header["synth"]["pivot"] == [111, 291]
+    assert gt.tpose_end == 297 and gt.motion_start == 357
+    still = gt.local_rotations[:111, 1:]
     np.testing.assert_allclose(np.abs(still[..., 0]), 1.0, atol=1e-6)  # identity local rotations: the T-pose
-    np.testing.assert_allclose(gt.positions[: gt.tpose_end], gt.positions[[0]].repeat(gt.tpose_end, 0), atol=1e-6)
+    np.testing.assert_allclose(gt.positions[:111], gt.positions[[0]].repeat(111, 0), atol=1e-6)
+    # The pivot step turns the head and the wrists (and sways forearms, neck and chest a little); the hips,
+    # legs and feet keep the T-pose.
+    turned = np.degrees(quat.angle(gt.local_rotations[111:291])).max(axis=0)
+    for name in ("Head", "LeftHand", "RightHand"):
+        assert turned[JOINT_INDEX[name]] > 20.0, name
+    for name in ("LeftLowerArm", "RightLowerArm", "Neck", "Chest"):
+        assert 0.5 < turned[JOINT_INDEX[name]] < 5.0, name
+    for name in ("Spine", "LeftUpperLeg", "LeftLowerLeg", "RightFoot", "LeftToes"):
+        assert turned[JOINT_INDEX[name]] < 1e-6, name
+    np.testing.assert_allclose(np.abs(gt.local_rotations[291:gt.tpose_end, 1:, 0]), 1.0, atol=1e-6)
     # Arms horizontal, spread; the first motion root position and heading.
     p = gt.positions[0]
     assert abs(p[JOINT_INDEX["LeftHand"], 1] - p[JOINT_INDEX["LeftUpperArm"], 1]) < 1e-6

@@ -333,6 +333,47 @@ def sample_device_indices(seed: int) -> np.ndarray:
     return idx
 
 
+PIVOT_DELAY_S = 0.35  # the pivot step begins this long after the trigger (after the still stretch)
+# The pivot step: (joint, axis, amplitude in degrees, frequency in Hz) of each sine; two
+# axes per joint so that the turning pins the pivot down in 3D.
+PIVOT_SINES: tuple[tuple[str, tuple[float, float, float], float, float], ...] = (
+    ("Head", (0.0, 1.0, 0.0), 30.0, 0.55),  # shake
+    ("Head", (1.0, 0.0, 0.0), 18.0, 0.85),  # nod
+    ("LeftHand", (0.0, 0.0, 1.0), 35.0, 1.1),  # flex up/down
+    ("LeftHand", (0.0, 1.0, 0.0), 25.0, 0.7),  # swing forward/back
+    ("RightHand", (0.0, 0.0, 1.0), 35.0, 1.0),
+    ("RightHand", (0.0, 1.0, 0.0), 25.0, 0.75),
+)
+# Nobody holds the rest perfectly still meanwhile: the forearms, neck and chest sway a
+# little (at other frequencies), so that the pivots are found from an imperfect turn.
+PIVOT_SWAY: tuple[tuple[str, tuple[float, float, float], float, float], ...] = (
+    ("LeftLowerArm", (0.0, 0.0, 1.0), 2.0, 0.45),  # ~0.8 cm at the wrist
+    ("LeftLowerArm", (0.0, 1.0, 0.0), 1.5, 0.6),
+    ("RightLowerArm", (0.0, 0.0, 1.0), 2.0, 0.5),
+    ("RightLowerArm", (0.0, 1.0, 0.0), 1.5, 0.65),
+    ("Neck", (1.0, 0.0, 0.0), 3.0, 0.4),
+    ("Neck", (0.0, 1.0, 0.0), 3.0, 0.3),
+    ("Chest", (0.0, 0.0, 1.0), 1.0, 0.35),
+)
+
+
+def _pivot_motion(local: np.ndarray, start: int, end: int, fps: float) -> None:
+    """Nod/shake the head and roll the wrists in local rotations (T, J, 4), frames start..end,
+    easing in and out over 0.3 s; everything else keeps its pose."""
+    n = end - start
+    t = np.arange(n) / fps
+    ease = min(int(0.3 * fps), n // 2)
+    env = np.ones(n)
+    if ease:
+        ramp = _smoothstep(np.arange(ease) / ease)
+        env[:ease], env[n - ease:] = ramp, ramp[::-1]
+    for name, axis, amp, freq in PIVOT_SINES + PIVOT_SWAY:
+        j = JOINT_INDEX[name]
+        ang = np.radians(amp) * env * np.sin(2 * np.pi * freq * t)
+        turn = quat.from_axis_angle(np.broadcast_to(np.array(axis), (n, 3)), ang)
+        local[start:end, j] = quat.mul(local[start:end, j], turn)
+
+
 def _sample_losses(rng: np.random.Generator, start: int, T: int, fps: float, enabled: bool) -> np.ndarray:
     rows = []
     n_motion = T - start
@@ -365,6 +406,7 @@ def synth(
     tpose_s: float = 3.0,
     tpose_blend_s: float = 1.0,
     trigger_s: float = 1.5,
+    pivot_s: float = 3.0,
     clip_blend_s: float = 0.5,
     jitter_pos_m: float = 0.0002,
     jitter_rot_deg: float = 0.1,
@@ -378,6 +420,9 @@ def synth(
     """Make a pose log (``out_path``) and its ground truth (``gt_path``, default
     :func:`ground_truth_path`) from one BVH or a list of them (concatenated).
     ``height``: stature in metres (see :data:`HEAD_TOP_M`); None keeps the actor's.
+    ``pivot_s``: after the trigger's still stretch the user, arms still out, nods and
+    shakes the head and rolls both wrists for this long (the calibration's pivot step,
+    calibration/pivot.py); the T-pose is held until it ends. 0: no pivot step.
     Returns the ground truth."""
     paths = [bvh_path] if isinstance(bvh_path, (str, Path)) else list(bvh_path)
     if not paths:
@@ -407,8 +452,12 @@ def synth(
     root_y_t *= scale
     head_height = head_height0 * scale
 
-    # T-pose prefix: still at the first root position and heading, then blend into frame 0.
-    n_pre = int(round(tpose_s * fps))
+    # T-pose prefix: still at the first root position and heading (with the pivot step
+    # when asked), then blend into frame 0.
+    pivot_start = int(round((trigger_s + PIVOT_DELAY_S) * fps))
+    pivot_end = pivot_start + int(round(pivot_s * fps)) if pivot_s > 0 else pivot_start
+    hold_s = max(tpose_s - tpose_blend_s, pivot_end / fps + 0.1 if pivot_s > 0 else 0.0)
+    n_pre = int(round((hold_s + tpose_blend_s) * fps))
     n_blend = min(int(round(tpose_blend_s * fps)), n_pre)
     tpose_end = n_pre - n_blend
     J = len(JOINT_NAMES)
@@ -418,6 +467,8 @@ def synth(
     t_root = np.array([root_m[0, 0], root_y_t, root_m[0, 2]])
     pre_rot = np.broadcast_to(t_rot, (n_pre, J, 4)).copy()
     pre_root = np.broadcast_to(t_root, (n_pre, 3)).copy()
+    if pivot_end > pivot_start:
+        _pivot_motion(pre_rot, pivot_start, pivot_end, fps)
     if n_blend:
         w = _smoothstep((np.arange(n_blend) + 1.0) / (n_blend + 1.0))
         pre_rot[tpose_end:] = quat.slerp(
@@ -491,7 +542,8 @@ def synth(
         rate_hz=fps,
         ground_truth=gt_path.name,
         synth={"bvh": list(sources), "seed": int(seed), "height": round(height_out, 4),
-               "motion_start": n_pre, "tpose_end": tpose_end, "trigger_frame": trigger_frame},
+               "motion_start": n_pre, "tpose_end": tpose_end, "trigger_frame": trigger_frame,
+               "pivot": [pivot_start, pivot_end]},
     )
     gt = GroundTruth(
         t=times, positions=g_pos, rotations=g_rot, local_rotations=local, root_positions=root,
@@ -515,7 +567,8 @@ def add_synth_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
     p = subparsers.add_parser(
         "synth",
         help="make a pose log (and its ground truth) from mocap",
-        description="Synthesise a pose log from BVH mocap: a T-pose with a trigger press, then the motion, "
+        description="Synthesise a pose log from BVH mocap: a T-pose with a trigger press and the calibration's "
+        "pivot step, then the motion, "
         "seen through six rigidly mounted devices with per-seed offsets, jitter and short tracking losses. "
         "The ground truth is written beside the log (NAME.gt.npz).",
     )
@@ -524,6 +577,9 @@ def add_synth_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
     p.add_argument("--seed", type=int, default=0, help="mounting offsets, serials, jitter and losses (default 0)")
     p.add_argument("--height", type=float, default=None, metavar="M", help="scale the body to this stature in metres")
     p.add_argument("--tpose-seconds", type=float, default=3.0, help="T-pose stretch before the motion (default 3)")
+    p.add_argument("--pivot-seconds", type=float, default=3.0,
+                   help="after the press, nod/shake the head and roll the wrists this long (calibration's "
+                        "pivot step; default 3, 0 for none)")
     p.add_argument("--no-losses", action="store_true", help="no tracking losses")
     p.add_argument("--no-roles", action="store_true", help="controllers report no LeftHand/RightHand role")
     p.add_argument("--decimals", type=int, default=5, help="decimals of the matrix values (default 5)")
@@ -537,6 +593,7 @@ def run_synth(args: argparse.Namespace) -> int:
         gt = synth(
             args.bvh, args.out, seed=args.seed, height=args.height, tpose_s=args.tpose_seconds,
             tpose_blend_s=min(1.0, args.tpose_seconds / 3), trigger_s=min(1.5, args.tpose_seconds / 2),
+            pivot_s=max(0.0, args.pivot_seconds),
             losses=not args.no_losses, controller_roles=not args.no_roles, decimals=args.decimals, gt_path=args.gt,
         )
     except (SynthError, OSError, ValueError, KeyError) as e:
