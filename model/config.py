@@ -18,6 +18,9 @@ class ModelConfig:
     padding_mode: str = "reflect"
     ik_hidden: int = 128  # paper: 128
     ik_layers: int = 2  # hidden layers per limb MLP (paper: 2)
+    # Real-time inference (ours): estimates of the current frame on this many phases of the
+    # stride grid, blended (tracker_daemon/shift_ensemble.py); 1 is the paper's inference.
+    inference_phases: int = 1
 
     # Training.
     batch_size: int = 256  # paper: 256
@@ -30,6 +33,12 @@ class ModelConfig:
     ik_frames: int = 4  # IK trained on the last frames of each window (real time uses the last one)
     dropout_prob: float = 0.15  # sampler's simulated tracking loss (a frozen sensor per window)
     stride: int = 8  # window stride over the training motions
+    # Temporal consistency (ours, not the paper's): each sample is K consecutive real-time windows
+    # (ending at t-K+1 .. t); the jerk and velocity of their last frames, the frames the daemon
+    # shows, are matched to the ground truth's. 1 = off (the paper's training).
+    temporal_frames: int = 1
+    temporal_weight: float = 1.0  # generator: L_DQ + w * L_T
+    temporal_weight_ik: float = 0.1  # learned IK: L_S + lambda * L_Reg + w * L_T
     seed: int = 0
 
     def override(self, assignments: list[str]) -> None:

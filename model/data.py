@@ -224,6 +224,10 @@ class WindowSampler:
     Batch keys: ``q`` (B,T,J,8) full-body root-space DQ target; ``q_sparse`` (B,T,6,8) and
     ``d`` (B,T,3) the network input (with any simulated tracking loss); ``s`` (B,J,3)
     offsets; ``local_rot`` (B,T,J,4); ``root_pos`` (B,T,3); ``world_pos`` (B,T,J,3).
+
+    ``consecutive=K`` (> 1): each sample is a stretch of T + K - 1 frames cut into the K
+    windows ending at its last K frames, as the daemon sees them one frame after the other
+    (each window signed and rooted on its own); the batch then holds B * K windows, sample-major.
     """
 
     def __init__(
@@ -233,18 +237,23 @@ class WindowSampler:
         stride: int = 8,
         augment: Augment | None = None,
         seed: int = 0,
+        consecutive: int = 1,
     ) -> None:
         if not motions:
             raise ValueError("no motions to sample windows from")
+        if consecutive < 1:
+            raise ValueError(f"consecutive must be >= 1, got {consecutive}")
         self.window = window
+        self.consecutive = consecutive
+        span = window + consecutive - 1
         self.augment = augment if augment is not None else Augment()
         self.rng = np.random.default_rng(seed)
         self.rot = [m.rotations.astype(np.float32) for m in motions]
         self.root = [m.root_positions.astype(np.float32) for m in motions]
         self.offsets = [m.offsets for m in motions]
-        idx = [(i, s) for i, m in enumerate(motions) for s in window_starts(m.n_frames, window, stride)]
+        idx = [(i, s) for i, m in enumerate(motions) for s in window_starts(m.n_frames, span, stride)]
         if not idx:
-            raise ValueError(f"no motion is {window} frames long")
+            raise ValueError(f"no motion is {span} frames long")
         self.index = np.array(idx, dtype=int)
 
     def __len__(self) -> int:
@@ -253,7 +262,7 @@ class WindowSampler:
     def batch(self, batch_size: int, indices: np.ndarray | None = None, augment: bool = True) -> dict[str, np.ndarray]:
         if indices is None:
             indices = self.rng.integers(0, len(self.index), batch_size)
-        W = self.window
+        W = self.window + self.consecutive - 1  # frames per sample
         aug = self.augment if augment else Augment(False, False, False, 0.0)
         B = len(indices)
         # float32 throughout: the batch is built every step, and halves its cost.
@@ -278,11 +287,15 @@ class WindowSampler:
                 p = quat.rotate(yq, p - pivot) + pivot
             rot[b], root[b], offs[b] = r, p, o
         world_pos, world_rot = fk.forward_kinematics(rot, root, offs[:, None], PARENTS)
-        q = canonical_sign(dualquat.root_space_from_world(world_pos, world_rot))
         sp_pos = world_pos[:, :, SPARSE_JOINTS].copy()
         sp_rot = world_rot[:, :, SPARSE_JOINTS].copy()
         if aug.dropout_prob > 0:
             self._simulate_tracking_loss(sp_pos, sp_rot, aug)
+        if self.consecutive > 1:
+            cut = self._consecutive_windows
+            world_pos, world_rot, sp_pos, sp_rot, rot, root = map(cut, (world_pos, world_rot, sp_pos, sp_rot, rot, root))
+            offs = np.repeat(offs, self.consecutive, axis=0)
+        q = canonical_sign(dualquat.root_space_from_world(world_pos, world_rot))
         q_sparse, d = sparse_from_world(sp_pos, sp_rot)
         f32 = np.float32
         return {
@@ -294,6 +307,11 @@ class WindowSampler:
             "root_pos": root.astype(f32),
             "world_pos": world_pos.astype(f32),
         }
+
+    def _consecutive_windows(self, a: np.ndarray) -> np.ndarray:
+        """(B, W + K - 1, ...) -> (B * K, W, ...): the K windows ending at the last K frames."""
+        W, K = self.window, self.consecutive
+        return np.stack([a[:, k : k + W] for k in range(K)], axis=1).reshape((-1, W) + a.shape[2:])
 
     def _simulate_tracking_loss(self, pos: np.ndarray, rot: np.ndarray, aug: Augment) -> None:
         """A lost sensor holds its last pose for a few frames (what the daemon feeds the model)."""

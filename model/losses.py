@@ -1,4 +1,5 @@
-"""Losses: the generator's L_DQ and the learned IK's L_S + lambda * L_Reg."""
+"""Losses: the generator's L_DQ, the learned IK's L_S + lambda * L_Reg, and our
+temporal term L_T on consecutive real-time frames."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -54,3 +55,20 @@ def loss_ik(
     with torch.no_grad():
         ee_cm = 100.0 * (p_ik[:, EE] - gt_pos[:, EE]).norm(dim=-1).mean()
     return IKLoss(l_s + lambda_reg * l_reg, l_s, l_reg, ee_cm)
+
+
+def loss_temporal(pred_pos: torch.Tensor, gt_pos: torch.Tensor) -> torch.Tensor:
+    """L_T on (B, K, J, 3) root-space positions (metres) of K consecutive real-time frames:
+    MSE of the last jerk (third difference, when K >= 4) and of the velocities (first
+    differences), in cm per frame^n so that both are of order one. The jitter metric is
+    mean jerk, and a window's last frame (what the daemon shows) is the least constrained."""
+    K = pred_pos.shape[1]
+    if K < 2:
+        raise ValueError(f"loss_temporal needs at least 2 consecutive frames, got {K}")
+    p, g = 100.0 * pred_pos, 100.0 * gt_pos
+    loss = mse(p[:, 1:] - p[:, :-1], g[:, 1:] - g[:, :-1])
+    if K >= 4:
+        jp = p[:, 3:] - 3 * p[:, 2:-1] + 3 * p[:, 1:-2] - p[:, :-3]
+        jg = g[:, 3:] - 3 * g[:, 2:-1] + 3 * g[:, 1:-2] - g[:, :-3]
+        loss = loss + mse(jp, jg)
+    return loss

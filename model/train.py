@@ -36,14 +36,19 @@ from model.data import (
     split_hash,
 )
 from model.generator import Generator
-from model.ik import LearnedIK, split_dq
-from model.losses import loss_dq, loss_ik
+from model.ik import LearnedIK, fk_root_space, split_dq
+from model.losses import loss_dq, loss_ik, loss_temporal
 from tracker_daemon.kinematics.skeleton import SPARSE_JOINTS
 from tracker_daemon.motion.retarget import JointMap
 
 log = logging.getLogger("sparseposer.train")
 
-LOG_FIELDS = ["step", "elapsed_s", "split", "l_dq", "l_ik", "l_s", "l_reg", "ee_cm", "lr", "windows_per_s"]
+# What the weights' shapes depend on: fixed when fine-tuning from a checkpoint.
+ARCHITECTURE_FIELDS = ("window", "neighbour_distance", "levels", "kernel_size", "fine_kernel_size", "enc_channels",
+                       "static_channels", "padding_mode", "ik_hidden", "ik_layers")
+
+LOG_FIELDS = ["step", "elapsed_s", "split", "l_dq", "l_ik", "l_s", "l_reg", "ee_cm", "l_t", "l_t_ik", "lr",
+              "windows_per_s"]
 
 
 # --------------------------------------------------------------------------- training step
@@ -94,22 +99,59 @@ class Trainer:
         gen_rot, ik_rot = self.ik.from_dq(gen_dq, sparse, offsets)
         return loss_ik(ik_rot, gen_rot, offsets, gt_pos, gt_rot, self.cfg.lambda_reg, self.cfg.ik_pos_weight)
 
+    # With cfg.temporal_frames = K > 1 a batch holds B samples of K consecutive windows
+    # (WindowSampler(consecutive=K)); the real-time frames are the windows' last frames.
+
+    def _last_frames(self, t: dict[str, torch.Tensor], pred: torch.Tensor):
+        """Generator DQs, sensors, offsets and ground truth of each window's last frame, (B*K, ...)."""
+        gen_dq = self.gen.denormalize(pred[:, -1])
+        gt_rot, gt_pos = split_dq(t["q"][:, -1])
+        return gen_dq, t["q_sparse"][:, -1], t["s"], gt_rot, gt_pos
+
+    def _sequence(self, x: torch.Tensor) -> torch.Tensor:
+        return x.reshape(-1, self.cfg.temporal_frames, *x.shape[1:])
+
+    def temporal_loss(self, rot: torch.Tensor, offsets: torch.Tensor, gt_pos: torch.Tensor) -> torch.Tensor:
+        """L_T of root-space rotations (B*K, J, 4) of the real-time frames against the ground truth."""
+        pos = fk_root_space(rot, offsets)
+        return loss_temporal(self._sequence(pos), self._sequence(gt_pos))
+
+    def ik_loss_realtime(self, t, pred):
+        gen_dq, sparse, offsets, gt_rot, gt_pos = self._last_frames(t, pred)
+        gen_rot, ik_rot = self.ik.from_dq(gen_dq, sparse, offsets)
+        li = loss_ik(ik_rot, gen_rot, offsets, gt_pos, gt_rot, self.cfg.lambda_reg, self.cfg.ik_pos_weight)
+        l_t = self.temporal_loss(ik_rot, offsets, gt_pos)
+        return li, l_t, li.total + self.cfg.temporal_weight_ik * l_t
+
     def step(self, batch: dict[str, np.ndarray]) -> dict[str, float]:
         self.gen.train()
         self.ik.train()
         t = self.tensors(batch)
+        temporal = self.cfg.temporal_frames > 1
         pred = self.gen(t["qsn"], t["dn"], t["sn"])
         l_dq = loss_dq(pred, t["qn"])
+        out: dict[str, float] = {"l_dq": l_dq.item()}
+        l_gen = l_dq
+        if temporal:
+            gen_dq, _, offsets, _, gt_pos = self._last_frames(t, pred)
+            l_t = self.temporal_loss(split_dq(gen_dq)[0], offsets, gt_pos)
+            l_gen = l_dq + self.cfg.temporal_weight * l_t
+            out["l_t"] = l_t.item()
         self.opt_gen.zero_grad(set_to_none=True)
-        l_dq.backward()
+        l_gen.backward()
         self.opt_gen.step()
         # IK on the generator's (pre-step) output, frozen.
-        li = self.ik_loss(t, pred.detach())
+        if temporal:
+            li, l_t_ik, total = self.ik_loss_realtime(t, pred.detach())
+            out["l_t_ik"] = l_t_ik.item()
+        else:
+            li = self.ik_loss(t, pred.detach())
+            total = li.total
         self.opt_ik.zero_grad(set_to_none=True)
-        li.total.backward()
+        total.backward()
         self.opt_ik.step()
-        return {"l_dq": l_dq.item(), "l_ik": li.total.item(), "l_s": li.l_s.item(), "l_reg": li.l_reg.item(),
-                "ee_cm": li.ee_cm.item()}
+        out.update({"l_ik": li.total.item(), "l_s": li.l_s.item(), "l_reg": li.l_reg.item(), "ee_cm": li.ee_cm.item()})
+        return out
 
     @torch.no_grad()
     def evaluate(self, batches: list[dict[str, np.ndarray]]) -> dict[str, float]:
@@ -120,10 +162,17 @@ class Trainer:
         for b in batches:
             t = self.tensors(b)
             pred = self.gen(t["qsn"], t["dn"], t["sn"])
-            li = self.ik_loss(t, pred)
             w = len(b["q"])
-            vals = {"l_dq": loss_dq(pred, t["qn"]).item(), "l_ik": li.total.item(), "l_s": li.l_s.item(),
-                    "l_reg": li.l_reg.item(), "ee_cm": li.ee_cm.item()}
+            vals = {"l_dq": loss_dq(pred, t["qn"]).item()}
+            if self.cfg.temporal_frames > 1 and w % self.cfg.temporal_frames == 0:
+                gen_dq, _, offsets, _, gt_pos = self._last_frames(t, pred)
+                vals["l_t"] = self.temporal_loss(split_dq(gen_dq)[0], offsets, gt_pos).item()
+                li, l_t_ik, _ = self.ik_loss_realtime(t, pred)
+                vals["l_t_ik"] = l_t_ik.item()
+            else:
+                li = self.ik_loss(t, pred)
+            vals.update({"l_ik": li.total.item(), "l_s": li.l_s.item(), "l_reg": li.l_reg.item(),
+                         "ee_cm": li.ee_cm.item()})
             for k, v in vals.items():
                 acc[k] = acc.get(k, 0.0) + v * w
             n += w
@@ -145,11 +194,15 @@ def lr_at(cfg: ModelConfig, step: int, progress: float | None) -> float:
 
 def append_log(path: Path, row: dict) -> None:
     new = not path.exists()
+    fields = LOG_FIELDS
+    if not new:  # a log begun by an older version keeps its own columns
+        with path.open(newline="") as f:
+            fields = next(csv.reader(f), None) or LOG_FIELDS
     with path.open("a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+        w = csv.DictWriter(f, fieldnames=fields)
         if new:
             w.writeheader()
-        w.writerow({k: row.get(k, "") for k in LOG_FIELDS})
+        w.writerow({k: row.get(k, "") for k in fields})
 
 
 def plot_losses(log_path: Path, png_path: Path) -> None:
@@ -237,6 +290,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--lr", type=float, default=None)
     ap.add_argument("--resume", action="store_true", help="require a checkpoint in --out (resuming is automatic anyway)")
     ap.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint in --out (it is overwritten)")
+    ap.add_argument("--init-from", default=None, metavar="CKPT",
+                    help="fine-tune: start a new run in --out from this checkpoint's weights, normalisation and "
+                         "config (--set may change training fields), with fresh optimisers and schedule")
     ap.add_argument("--checkpoint-every", type=float, default=300.0, help="seconds between checkpoints")
     ap.add_argument("--val-every", type=int, default=250, help="steps between validations")
     ap.add_argument("--val-windows", type=int, default=1024, help="validation windows (fixed, un-augmented)")
@@ -267,7 +323,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     loaded = load_checkpoint(ckpt_path) if resume else None
-    cfg = loaded.config if loaded else ModelConfig()
+    init = None
+    if args.init_from and not resume:
+        try:
+            init = load_checkpoint(args.init_from)
+        except (FileNotFoundError, ValueError) as e:
+            print(f"sparseposer-train: --init-from: {e}", file=sys.stderr)
+            return 2
+    elif args.init_from:
+        log.info("--init-from ignored: resuming the fine-tuning run in %s", out)
+    cfg = loaded.config if loaded else (ModelConfig.from_dict(init.config.to_dict()) if init else ModelConfig())
     if args.set:
         if resume:
             log.warning("--set ignored: resuming uses the checkpoint's config")
@@ -276,6 +341,11 @@ def main(argv: list[str] | None = None) -> int:
                 cfg.override(args.set)
             except ValueError as e:
                 print(f"sparseposer-train: {e}", file=sys.stderr)
+                return 2
+            changed = [f for f in ARCHITECTURE_FIELDS if init and getattr(cfg, f) != getattr(init.config, f)]
+            if changed:
+                print(f"sparseposer-train: --set {changed[0]}: the architecture cannot change when fine-tuning "
+                      f"(--init-from {args.init_from})", file=sys.stderr)
                 return 2
     if args.batch_size is not None:
         cfg.batch_size = args.batch_size
@@ -300,23 +370,28 @@ def main(argv: list[str] | None = None) -> int:
         train_files = train_files[: args.files_limit]
         val_files = val_files[: max(1, args.files_limit // 4)]
     shash = split_hash(train_files)
-    if loaded and loaded.split_hash and loaded.split_hash != shash:
-        print(f"sparseposer-train: {ckpt_path}: trained on split {loaded.split_hash}, these files give {shash} "
-              f"(same --data/--files-limit, or --fresh)", file=sys.stderr)
-        return 2
+    for src, what in ((loaded, ckpt_path), (init, args.init_from)):
+        if src and src.split_hash and src.split_hash != shash:
+            print(f"sparseposer-train: {what}: trained on split {src.split_hash}, these files give {shash} "
+                  f"(same --data/--files-limit, or --fresh)", file=sys.stderr)
+            return 2
     log.info("%d train files, %d validation files (split %s)", len(train_files), len(val_files), shash)
     cache = Path(args.cache_dir) if args.cache_dir else None
     joint_map = JointMap.load(args.joint_map) if args.joint_map else None
     train_motions = load_motions(train_files, cache_dir=cache, joint_map=joint_map)
     val_motions = load_motions(val_files, cache_dir=cache, joint_map=joint_map) if val_files else []
+    K = max(1, cfg.temporal_frames)
+    if cfg.batch_size % K:
+        print(f"sparseposer-train: batch size {cfg.batch_size} is not a multiple of temporal_frames {K}", file=sys.stderr)
+        return 2
     sampler = WindowSampler(train_motions, window=cfg.window, stride=cfg.stride,
                             augment=Augment(dropout_prob=cfg.dropout_prob),
-                            seed=cfg.seed + (loaded.step if loaded else 0))
+                            seed=cfg.seed + (loaded.step if loaded else 0), consecutive=K)
     val_batches = []
     try:
         if val_motions:
-            vs = WindowSampler(val_motions, window=cfg.window, stride=cfg.stride, seed=1234)
-            val_batches = vs.fixed_batches(cfg.batch_size, args.val_windows)
+            vs = WindowSampler(val_motions, window=cfg.window, stride=cfg.stride, seed=1234, consecutive=K)
+            val_batches = vs.fixed_batches(cfg.batch_size // K, max(1, args.val_windows // K))
     except ValueError as e:
         log.warning("no validation windows: %s", e)
     log.info("%d train windows, %d validation windows", len(sampler), sum(len(b["q"]) for b in val_batches))
@@ -324,6 +399,9 @@ def main(argv: list[str] | None = None) -> int:
     # ---- model
     if loaded:
         norm, gen, ik = loaded.norm, loaded.generator, loaded.ik
+    elif init:
+        norm, gen, ik = init.norm, init.generator, init.ik
+        log.info("fine-tuning from %s (step %d, %.1f min trained)", args.init_from, init.step, init.elapsed_s / 60)
     else:
         norm = NormStats.compute(sampler, n_batches=8 if len(sampler) > 2048 else 2, batch_size=256)
         gen, ik = Generator(cfg), LearnedIK(cfg)
@@ -343,6 +421,10 @@ def main(argv: list[str] | None = None) -> int:
              n_gen, n_ik, cfg.batch_size, cfg.lr, cfg.lr_min)
 
     budget_s = args.time_budget * 60.0 if args.time_budget is not None else None
+    # A fine-tuning run remembers where it started (its own step and time count from zero).
+    init_info = {k: loaded.raw[k] for k in ("init_from", "init_step", "init_elapsed_s") if loaded and k in loaded.raw}
+    if init:
+        init_info = {"init_from": str(args.init_from), "init_step": init.step, "init_elapsed_s": init.elapsed_s}
 
     def progress_frac() -> float | None:
         fr = []
@@ -355,7 +437,7 @@ def main(argv: list[str] | None = None) -> int:
     def save(reason: str) -> None:
         save_checkpoint(ckpt_path, config=cfg, generator=gen, ik=ik, norm=norm, step=step, elapsed_s=elapsed,
                         split_hash=shash, opt_generator=trainer.opt_gen, opt_ik=trainer.opt_ik,
-                        extra={"n_train_files": len(train_files), "n_val_files": len(val_files)})
+                        extra={"n_train_files": len(train_files), "n_val_files": len(val_files), **init_info})
         plot_losses(out / "log.csv", out / "losses.png")
         log.info("checkpoint (%s) at step %d -> %s", reason, step, ckpt_path)
 
@@ -374,7 +456,7 @@ def main(argv: list[str] | None = None) -> int:
     last_ckpt = time.monotonic()
     win_t0, win_n = time.monotonic(), 0
     wps = 0.0
-    batches = Prefetcher(lambda: sampler.batch(cfg.batch_size))
+    batches = Prefetcher(lambda: sampler.batch(cfg.batch_size // K))
     try:
         while not stop["flag"]:
             if args.max_steps is not None and step >= args.max_steps:
@@ -399,7 +481,8 @@ def main(argv: list[str] | None = None) -> int:
                 wps = win_n / max(now - win_t0, 1e-6)
             fr = progress_frac()
             eta = f" ETA {_fmt_time(elapsed * (1 - fr) / fr)}" if fr and fr > 0 else ""
-            prog.show(f"step {step} | L_DQ {losses['l_dq']:.4f} | L_IK {losses['l_ik']:.4f} | "
+            lt = f" | L_T {losses['l_t']:.4f}/{losses['l_t_ik']:.4f}" if "l_t" in losses else ""
+            prog.show(f"step {step} | L_DQ {losses['l_dq']:.4f} | L_IK {losses['l_ik']:.4f}{lt} | "
                       f"EE {losses['ee_cm']:.1f} cm | {wps:.0f} win/s | lr {lr:.2g} | {_fmt_time(elapsed)}{eta}")
             if step % args.log_every == 0 or step == 1:
                 row = {k: v / acc_n for k, v in acc.items()}

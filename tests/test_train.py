@@ -33,3 +33,46 @@ def test_tiny_run_and_resume(tmp_path, data_dir):
 def test_resume_requires_a_checkpoint(tmp_path, data_dir):
     assert main(["--data", str(data_dir / "dataset-2"), "--out", str(tmp_path / "none"), "--resume",
                  "--max-steps", "1"]) == 2
+
+
+def test_fine_tune_with_the_temporal_loss(tmp_path, data_dir):
+    """--init-from starts a new run from a checkpoint's weights; temporal_frames=4 trains on four
+    consecutive real-time windows per sample and logs L_T for the generator and the IK."""
+    base = tmp_path / "base"
+    common = ["--data", str(data_dir / "dataset-2"), "--files-limit", "4", "--cache-dir", str(tmp_path / "cache"),
+              "--val-windows", "16"]
+    assert main(common + ["--out", str(base), "--batch-size", "16", "--max-steps", "2"]) == 0
+    ft = tmp_path / "ft"
+    assert main(common + ["--out", str(ft), "--init-from", str(base), "--batch-size", "16", "--max-steps", "2",
+                          "--set", "temporal_frames=4"]) == 0
+    ck = load_checkpoint(ft)
+    assert ck.step == 2 and ck.config.temporal_frames == 4
+    assert ck.raw["init_from"] == str(base) and ck.raw["init_step"] == 2
+    rows = list(csv.DictReader((ft / "log.csv").open()))
+    assert all(float(r["l_t"]) > 0 and float(r["l_t_ik"]) > 0 for r in rows if r["split"] in ("train", "val"))
+    # the architecture is the checkpoint's
+    assert main(common + ["--out", str(tmp_path / "arch"), "--init-from", str(base), "--max-steps", "1",
+                          "--set", "enc_channels=12,24,48"]) == 2
+    # a batch that does not split into groups of K windows is refused in one line
+    assert main(common + ["--out", str(tmp_path / "bad"), "--init-from", str(base), "--batch-size", "10",
+                          "--max-steps", "1", "--set", "temporal_frames=4"]) == 2
+
+
+def test_consecutive_windows_are_the_daemons_successive_windows(walk_file):
+    import numpy as np
+
+    from model.data import Augment, WindowSampler, load_motions
+    from tracker_daemon.kinematics import dualquat
+    from tracker_daemon.kinematics.skeleton import SPARSE_JOINTS
+
+    motions = load_motions([walk_file], cache_dir=None)
+    s = WindowSampler(motions, consecutive=4, augment=Augment(False, False, False, 0.0), seed=0)
+    b = s.batch(2, indices=np.array([0, 5]))
+    assert b["q"].shape[:2] == (8, 64) and b["q_sparse"].shape[:2] == (8, 64)
+    i, start = s.index[5]
+    pos, rot = motions[i].world()
+    for k in range(4):  # sample 1, window k ends at frame start + 63 + k
+        end = start + 64 + k
+        q, d = dualquat.sparse_from_world(pos[end - 64 : end, SPARSE_JOINTS], rot[end - 64 : end, SPARSE_JOINTS])
+        np.testing.assert_allclose(b["q_sparse"][4 + k], q, atol=1e-5)
+        np.testing.assert_allclose(b["d"][4 + k], d, atol=1e-5)
