@@ -195,12 +195,13 @@ def run_bench(checkpoint, realtime_path: str | Path, static_path: str | Path, *,
     sp, sr, offsets, source = bench_windows(W)
     engine = OnnxPoseEngine(realtime_path, threads=1, window=W, static_model=static_path)
     engine.set_skeleton(offsets)
-    qd = [engine.network_input(sp[i], sr[i]) for i in range(len(sp))]
-    q = [x[0][None].astype(np.float32) for x in qd]
-    d = [x[1][None].astype(np.float32) for x in qd]
-    ref = EagerReference(loaded)
+    qd = [engine.network_input(sp[i], sr[i]) for i in range(len(sp))]  # (K, W, ...) phase windows each
+    q = [x[0].astype(np.float32) for x in qd]
+    d = [x[1].astype(np.float32) for x in qd]
+    ref = EagerReference(loaded, engine.phases)
     ref.set_skeleton(offsets)
     base_feed = dict(engine._feed)
+    base_feed[mm.IN_OFFSETS] = engine._offsets_k
 
     def ort_fn(session):
         def f(i):

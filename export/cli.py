@@ -3,7 +3,8 @@
     sparseposer-export [--checkpoint model/default/checkpoint.pt] [--out model/default/]
                        [--dynamic-batch] [--bench] [--json OUT] [--iterations N]
 
-Writes ``sparseposer.onnx`` (real-time graph, batch 1, window 64) and
+Writes ``sparseposer.onnx`` (real-time graph, window 64, one batch of K shift-ensemble
+phase windows, K = ``--phases`` or the checkpoint's ``inference_phases``) and
 ``sparseposer_static.onnx`` (static encoder, once per calibration), plus
 ``sparseposer_batch.onnx`` (dynamic batch, offline) with ``--dynamic-batch``;
 checks them against torch eager before replacing anything. ``--bench`` then times
@@ -29,6 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--opset", type=int, default=None, help="ONNX opset (default 18)")
     ap.add_argument("--full-window", action="store_true",
                     help="export the full-window decoder instead of the last-frame one (for comparison)")
+    ap.add_argument("--phases", type=int, default=None,
+                    help="shift-ensemble phases of the real-time graph (default: the checkpoint's; 1: plain)")
     ap.add_argument("--bench", action="store_true", help="benchmark torch eager vs onnxruntime afterwards")
     ap.add_argument("--json", default=None, help="write the benchmark result here (JSON)")
     ap.add_argument("--iterations", type=int, default=2000, help="timed iterations per variant (default 2000)")
@@ -70,8 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_export:
         try:
             res = export_model(loaded, out, dynamic_batch=args.dynamic_batch, opset=args.opset or DEFAULT_OPSET,
-                               last_only=not args.full_window)
-        except RuntimeError as e:
+                               last_only=not args.full_window, phases=args.phases)
+        except (RuntimeError, ValueError) as e:
             print(f"sparseposer-export: {e}", file=sys.stderr)
             return 1
         for p in res.files:

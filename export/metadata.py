@@ -34,7 +34,7 @@ def weights_digest(state_dicts) -> str:
 
 
 def metadata_for(loaded, graph: str, *, batch: str = "1", static_graph: str = "", static_outputs=(),
-                 opset: int = 0, producer: str = "") -> ModelMetadata:
+                 opset: int = 0, producer: str = "", phases: int = 1) -> ModelMetadata:
     """The metadata of one exported graph of a :class:`model.checkpoint.Loaded`."""
     norm = {k: np.asarray(v) for k, v in loaded.norm.as_dict().items()}
     digest = weights_digest([loaded.generator.state_dict(), loaded.ik.state_dict(), norm])
@@ -55,6 +55,7 @@ def metadata_for(loaded, graph: str, *, batch: str = "1", static_graph: str = ""
         static_outputs=list(static_outputs),
         opset=int(opset),
         producer=producer,
+        phases=int(phases),
         config=loaded.config.to_dict(),
     )
 

@@ -14,7 +14,11 @@ what runs at every frame is only what the current frame needs:
   backwards from the last frame; reflect padding becomes a constant gather, linear
   upsampling a small constant matrix), then the learned IK on that frame only.
   ``last_only=False`` builds the full-window twin (same arithmetic on all 64 frames),
-  which the benchmark uses to measure what the trimming buys.
+  which the benchmark uses to measure what the trimming buys;
+* shift ensemble (``phases`` K > 1, tracker_daemon/shift_ensemble.py): the batch comes in
+  groups of K windows of one moment, and element k of a group gives its frame W-1-k
+  (the current frame, on phase k of the stride grid); the plan then keeps the last K
+  frames, and the caller blends the K estimates.
 
 ``reference_dq`` is the torch eager pipeline exactly as training runs it (the
 ``Generator``/``LearnedIK`` modules, normalised tensors, full window); parity tests
@@ -94,11 +98,11 @@ class TimeOp:
         return self.t_in - self.in_start
 
 
-def plan_time(ops: list[TimeOp], last_only: bool) -> list[TimeOp]:
-    """Backwards from the last op's output: each op's needed output suffix, its needed
-    input suffix, and the constants (gather indices / interpolation matrix) that
-    compute exactly those frames."""
-    need = ops[-1].t_out - 1 if last_only else 0
+def plan_time(ops: list[TimeOp], last_only: bool, n_last: int = 1) -> list[TimeOp]:
+    """Backwards from the last op's output (its last ``n_last`` frames, or all of them):
+    each op's needed output suffix, its needed input suffix, and the constants (gather
+    indices / interpolation matrix) that compute exactly those frames."""
+    need = ops[-1].t_out - n_last if last_only else 0
     for op in reversed(ops):
         op.out_start = need
         if op.kind == "conv":
@@ -363,20 +367,29 @@ class RealtimeGraph(nn.Module):
     in root space after / before the learned IK. In ``dq`` joint 0 carries the root
     sensor's rotation (as model/inference.py), in ``generator_dq`` the network's."""
 
-    def __init__(self, gen: Generator, ik: LearnedIK, norm, last_only: bool = True, layout: str = "time_major") -> None:
+    def __init__(self, gen: Generator, ik: LearnedIK, norm, last_only: bool = True, layout: str = "time_major",
+                 phases: int = 1) -> None:
         super().__init__()
         if layout not in ("time_major", "conv"):
             raise ValueError(f"layout must be 'time_major' or 'conv', found {layout!r}")
         self.layout = layout
         cfg = gen.cfg
         self.window = cfg.window
+        if not 1 <= phases <= cfg.window // 2:
+            raise ValueError(f"phases must be in 1..{cfg.window // 2}, found {phases}")
+        self.phases = int(phases)
+        K, W = self.phases, cfg.window
+        # Element k of each group of K: window frame W-1-k, as an index into the flattened
+        # (k, frame) axes of the group: of the last K decoder frames, and of the window.
+        self.register_buffer("phase_out", torch.tensor([k * K + (K - 1 - k) for k in range(K)], dtype=torch.long))
+        self.register_buffer("phase_frame", torch.tensor([k * W + (W - 1 - k) for k in range(K)], dtype=torch.long))
         self.n_joints = gen.n_joints
         self.n_primal = gen.levels.n_joints[-1]
         self.c_latent = cfg.enc_channels[-1]
         self.slope = cfg.leaky_slope
         self.last_only = last_only
         self.register_buffer("primal_order", torch.tensor(gen.levels.primal_order, dtype=torch.long))
-        self.ops = plan_time(_time_ops(cfg), last_only)
+        self.ops = plan_time(_time_ops(cfg), last_only, n_last=self.phases)
 
         # ---- encoder, input normalisation folded into the first convolution
         sp = np.asarray(SPARSE_JOINTS)
@@ -449,7 +462,6 @@ class RealtimeGraph(nn.Module):
         return self._forward_conv(q_sparse, displacement, offsets, *static)
 
     def _forward_tm(self, q_sparse, displacement, offsets, *static):
-        T = self.window
         x = torch.index_select(q_sparse, 2, self.primal_order).flatten(2)  # (B, T, 48)
         d8 = F.pad(displacement, (0, DQ - displacement.shape[-1]))
         x = torch.cat([x, d8], dim=-1)  # (B, T, 56), time-major
@@ -473,12 +485,23 @@ class RealtimeGraph(nn.Module):
             k += 1
             if i < self.n_dec - 1:
                 x = F.leaky_relu(x, self.slope)
-        last = x[:, -1]  # (B, J*8): the window's last frame, de-normalised
-        gen_dq = tk.dq_normalize(last.reshape(-1, self.n_joints, DQ))
-        return self.ik.from_dq(gen_dq, q_sparse[:, T - 1], offsets), gen_dq
+        return self._finish(x, q_sparse, offsets)
+
+    def _finish(self, x: torch.Tensor, q_sparse: torch.Tensor, offsets: torch.Tensor):
+        """Decoder frames (B, n, J*8), time-major -> (dq, generator_dq) of each element's frame."""
+        T, K = self.window, self.phases
+        if K == 1:
+            frame = x[:, -1]  # (B, J*8): the window's last frame, de-normalised
+            target = q_sparse[:, T - 1]
+        else:
+            jc = x.shape[-1]
+            frame = torch.index_select(x[:, -K:].reshape(-1, K * K, jc), 1, self.phase_out).reshape(-1, jc)
+            qs = q_sparse.reshape(-1, K * T, q_sparse.shape[2], DQ)
+            target = torch.index_select(qs, 1, self.phase_frame).reshape(-1, q_sparse.shape[2], DQ)
+        gen_dq = tk.dq_normalize(frame.reshape(-1, self.n_joints, DQ))
+        return self.ik.from_dq(gen_dq, target, offsets), gen_dq
 
     def _forward_conv(self, q_sparse, displacement, offsets, *static):
-        T = self.window
         x = torch.index_select(q_sparse, 2, self.primal_order).flatten(2)  # (B, T, 48)
         d8 = F.pad(displacement, (0, DQ - displacement.shape[-1]))
         x = torch.cat([x, d8], dim=-1).transpose(1, 2)  # (B, 56, T)
@@ -502,9 +525,7 @@ class RealtimeGraph(nn.Module):
             k += 1
             if i < self.n_dec - 1:
                 x = F.leaky_relu(x, self.slope)
-        last = x[:, :, -1]  # (B, J*8): the window's last frame, de-normalised
-        gen_dq = tk.dq_normalize(last.reshape(-1, self.n_joints, DQ))
-        return self.ik.from_dq(gen_dq, q_sparse[:, T - 1], offsets), gen_dq
+        return self._finish(x.transpose(1, 2), q_sparse, offsets)
 
 
 # --------------------------------------------------------------------------- torch eager reference
@@ -522,8 +543,9 @@ class EagerReference:
     window through ``Generator``, the learned IK on the last frame). Static features
     are cached per skeleton, as a real-time torch deployment would."""
 
-    def __init__(self, loaded: Loaded) -> None:
+    def __init__(self, loaded: Loaded, phases: int = 1) -> None:
         self.l = prepare(loaded)
+        self.phases = int(phases)
         n = loaded.norm
         f = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
         sp = torch.as_tensor(np.asarray(SPARSE_JOINTS), dtype=torch.long)
@@ -540,25 +562,30 @@ class EagerReference:
 
     @torch.no_grad()
     def __call__(self, q_sparse, d) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, W, 6, 8), (B, W, 3) raw tensors -> (dq, generator_dq) (B, J, 8) of the last frame."""
+        """(B, W, 6, 8), (B, W, 3) raw tensors -> (dq, generator_dq) (B, J, 8) of the last frame
+        (with phases K: of frame W-1-(b mod K), as the real-time graph)."""
         gen, ik = self.l.generator, self.l.ik
         q_sparse = torch.as_tensor(q_sparse, dtype=torch.float32)
         d = torch.as_tensor(d, dtype=torch.float32)
-        B = q_sparse.shape[0]
+        B, W = q_sparse.shape[:2]
         biases = self._biases if B == 1 else [b.expand(B, -1) for b in self._biases]
         pred = gen.dynamic((q_sparse - self.qs_mean) / self.qs_std, (d - self.d_mean) / self.d_std, biases)
-        gen_dq = gen.denormalize(pred[:, -1])
+        frame = torch.as_tensor([W - 1 - (b % self.phases) for b in range(B)], dtype=torch.long)
+        rows = torch.arange(B)
+        gen_dq = gen.denormalize(pred[rows, frame])
+        target = q_sparse[rows, frame]
         offsets = self._offsets.expand(B, -1, -1)
-        _, ik_rot = ik.from_dq(gen_dq, q_sparse[:, -1], offsets)
+        _, ik_rot = ik.from_dq(gen_dq, target, offsets)
         # The root's rotation is the root sensor's, never the network's (model/inference.py).
-        ik_rot = torch.cat([tk.quat_normalize(q_sparse[:, -1, :1, :4]), ik_rot[:, 1:]], dim=1)
+        ik_rot = torch.cat([tk.quat_normalize(target[:, :1, :4]), ik_rot[:, 1:]], dim=1)
         dq = tk.dq_from_rot_trans(ik_rot, fk_root_space(ik_rot, offsets, ik.parents))
         return dq, gen_dq
 
 
-def reference_dq(loaded: Loaded, q_sparse: np.ndarray, d: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """Torch eager output DQs (B, J, 8) of the windows' last frames."""
-    ref = EagerReference(loaded)
+def reference_dq(loaded: Loaded, q_sparse: np.ndarray, d: np.ndarray, offsets: np.ndarray,
+                 phases: int = 1) -> np.ndarray:
+    """Torch eager output DQs (B, J, 8) of the windows' last frames (see EagerReference)."""
+    ref = EagerReference(loaded, phases)
     ref.set_skeleton(offsets)
     return ref(q_sparse, d)[0].numpy()
 
@@ -639,42 +666,48 @@ def finalize(proto, meta, path: Path, ort_optimize: bool = True) -> Path:
 def export_model(checkpoint: str | Path | Loaded, out_dir: str | Path, *, dynamic_batch: bool = False,
                  opset: int = DEFAULT_OPSET, last_only: bool = True, realtime_name: str = mm.REALTIME_FILE,
                  static_name: str = mm.STATIC_FILE, batch_name: str = mm.BATCH_FILE,
-                 ort_optimize: bool = True, verify: bool = True, layout: str = "time_major") -> ExportResult:
+                 ort_optimize: bool = True, verify: bool = True, layout: str = "time_major",
+                 phases: int | None = None) -> ExportResult:
+    """``phases``: shift-ensemble phases of the real-time graph (default: the checkpoint's
+    ``inference_phases``); its static batch is then K windows of one moment."""
     loaded = checkpoint if isinstance(checkpoint, Loaded) else load_checkpoint(checkpoint)
     prepare(loaded)
     out_dir = Path(out_dir)
     cfg = loaded.config
+    K = int(phases if phases is not None else getattr(cfg, "inference_phases", 1))
     producer = f"torch {torch.__version__} dynamo exporter"
 
     static = StaticGraph(loaded.generator, loaded.norm).eval()
-    realtime = RealtimeGraph(loaded.generator, loaded.ik, loaded.norm, last_only=last_only, layout=layout).eval()
-    q, d, offsets = _example_inputs(cfg)
+    realtime = RealtimeGraph(loaded.generator, loaded.ik, loaded.norm, last_only=last_only, layout=layout,
+                             phases=K).eval()
+    q, d, offsets = _example_inputs(cfg, batch=K)
+    one = offsets[:1].contiguous()  # the static encoder runs once per skeleton: batch 1
     with torch.no_grad():
-        feats = static(offsets)
+        feats = static(one)
     s_names = static_output_names(len(feats))
     in_names = [mm.IN_Q_SPARSE, mm.IN_DISPLACEMENT, mm.IN_OFFSETS] + s_names
     out_names = [mm.OUT_DQ, mm.OUT_GENERATOR_DQ]
 
-    static_proto = _to_onnx(static, (offsets,), [mm.IN_OFFSETS], s_names, opset)
+    static_proto = _to_onnx(static, (one,), [mm.IN_OFFSETS], s_names, opset)
     static_path = finalize(static_proto, metadata_for(loaded, GRAPH_STATIC, static_outputs=s_names, opset=opset,
-                                                      producer=producer), out_dir / static_name, ort_optimize)
+                                                      producer=producer, phases=K), out_dir / static_name, ort_optimize)
     rt_proto = _to_onnx(realtime, (q, d, offsets, *feats), in_names, out_names, opset)
     rt_meta = metadata_for(loaded, GRAPH_REALTIME, static_graph=static_name, static_outputs=s_names, opset=opset,
-                           producer=producer)
+                           producer=producer, phases=K)
     rt_path = finalize(rt_proto, rt_meta, out_dir / realtime_name, ort_optimize)
     res = ExportResult(rt_path, static_path, opset=opset, files=[static_path, rt_path])
     if dynamic_batch:
-        qb, db, ob = _example_inputs(cfg, batch=2)
-        fb = tuple(f.expand(2, -1).contiguous() for f in feats)
+        qb, db, ob = _example_inputs(cfg, batch=2 * K)
+        fb = tuple(f.expand(2 * K, -1).contiguous() for f in feats)
         batch = torch.export.Dim("batch", min=1, max=4096)
         shapes = ({0: batch}, {0: batch}, {0: batch}, tuple({0: batch} for _ in s_names))  # *static: one tuple
         b_proto = _to_onnx(realtime, (qb, db, ob, *fb), in_names, out_names, opset, dynamic_shapes=shapes)
         b_meta = metadata_for(loaded, GRAPH_REALTIME, batch="dynamic", static_graph=static_name,
-                              static_outputs=s_names, opset=opset, producer=producer)
+                              static_outputs=s_names, opset=opset, producer=producer, phases=K)
         res.batch = finalize(b_proto, b_meta, out_dir / batch_name, ort_optimize)
         res.files.append(res.batch)
     if verify:
-        res.parity = verify_parity(loaded, res)
+        res.parity = verify_parity(loaded, res, K)
     log.info("exported %s", ", ".join(str(p) for p in res.files))
     return res
 
@@ -698,12 +731,13 @@ def synthetic_windows(window: int, n: int = 4, seed: int = 0):
     return q_sparse.astype(np.float32), dd.astype(np.float32), np.asarray(REFERENCE_OFFSETS, np.float32)
 
 
-def verify_parity(loaded: Loaded, res: ExportResult) -> dict[str, float]:
+def verify_parity(loaded: Loaded, res: ExportResult, phases: int = 1) -> dict[str, float]:
     """onnxruntime vs torch eager on synthetic windows; raises when the DQs differ by > 1e-4."""
     import onnxruntime as ort
 
-    q, d, offs = synthetic_windows(loaded.config.window)
-    ref = EagerReference(loaded)
+    K = phases
+    q, d, offs = synthetic_windows(loaded.config.window, n=4 * K)
+    ref = EagerReference(loaded, K)
     ref.set_skeleton(offs)
     want = ref(q, d)[0].numpy()
     so = ort.SessionOptions()
@@ -723,8 +757,9 @@ def verify_parity(loaded: Loaded, res: ExportResult) -> dict[str, float]:
             feed.update({n: np.repeat(f, B, 0) for n, f in zip(names, feats)})
             got = s.run([mm.OUT_DQ], feed)[0]
         else:
-            for b in range(len(q)):
-                feed = {mm.IN_Q_SPARSE: q[b : b + 1], mm.IN_DISPLACEMENT: d[b : b + 1], mm.IN_OFFSETS: offs[None]}
+            for b in range(0, len(q), K):  # the static batch: one group of K windows
+                feed = {mm.IN_Q_SPARSE: q[b : b + K], mm.IN_DISPLACEMENT: d[b : b + K],
+                        mm.IN_OFFSETS: np.repeat(offs[None], K, 0)}
                 feed.update(dict(zip(names, feats)))
                 got.append(s.run([mm.OUT_DQ], feed)[0])
             got = np.concatenate(got)

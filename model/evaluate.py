@@ -95,7 +95,7 @@ def engine_method(engine, future: int = 0) -> Method:
     return method
 
 
-def load_model_method(model_path: str | Path, mode: str, future: int = 0) -> Method:
+def load_model_method(model_path: str | Path, mode: str, future: int = 0, phases: int | None = None) -> Method:
     """Adapter from a trained model to a method. ``mode``: ``learned`` (generator +
     learned IK) or ``generator`` (no IK). A checkpoint (directory or ``.pt``) goes
     through ``model.inference.Reconstructor``; an ``.onnx`` file (or a directory with
@@ -111,8 +111,11 @@ def load_model_method(model_path: str | Path, mode: str, future: int = 0) -> Met
             raise ValueError(f"{onnx}: an ONNX model is the full method; 'generator' needs a checkpoint")
         from tracker_daemon import engine as rt_engine  # optional module of the runtime
 
-        return engine_method(rt_engine.OnnxPoseEngine(onnx), future)
-    return _torch_method(model_path, mode, future)
+        eng = rt_engine.OnnxPoseEngine(onnx)
+        if phases is not None and phases != eng.phases:
+            raise ValueError(f"{onnx}: exported for {eng.phases} phase(s); --phases {phases} needs a checkpoint")
+        return engine_method(eng, future)
+    return _torch_method(model_path, mode, future, phases)
 
 
 def _onnx_file(p: Path) -> Path | None:
@@ -123,23 +126,16 @@ def _onnx_file(p: Path) -> Path | None:
     return onnx[0] if onnx and not has_ckpt else None
 
 
-def _torch_method(model_path: Path, mode: str, future: int) -> Method:
-    """Adapter to ``model.inference.Reconstructor`` (written by another helper; this is
-    the one place to change if its API differs). Expected: a constructor from a
-    checkpoint (``Reconstructor.load(path)`` or ``.from_checkpoint(path)``) and
-    ``reconstruct_sequence(sparse_pos (T,6,3), sparse_rot (T,6,4), offsets (J,3), future=K,
-    use_ik=bool) -> local_rot (T,J,4)`` running frame by frame in real-time order."""
+def _torch_method(model_path: Path, mode: str, future: int, phases: int | None = None) -> Method:
+    """A learned method through ``model.inference.Reconstructor`` (torch), in real-time
+    order; 'learned' and 'generator' of one model share one pass per motion."""
     try:
         from model.inference import Reconstructor  # torch enters here only
     except ImportError as e:
-        raise ImportError(f"{model_path}: the learned methods need model/inference.py ({e})") from None
-    ctor = getattr(Reconstructor, "load", None) or getattr(Reconstructor, "from_checkpoint", None)
-    if ctor is None or not hasattr(Reconstructor, "reconstruct_sequence"):
-        raise ImportError("model.inference.Reconstructor has no load/from_checkpoint or reconstruct_sequence: "
-                          "adapt model.evaluate._torch_method to its API")
-    key = (str(Path(model_path).resolve()), future)
+        raise ImportError(f"{model_path}: the learned methods need torch ({e})") from None
+    key = (str(Path(model_path).resolve()), future, phases)
     if key not in _SHARED:
-        _SHARED[key] = {"rec": ctor(model_path), "motion": None, "out": None}
+        _SHARED[key] = {"rec": Reconstructor.load(model_path, phases), "motion": None, "out": None}
     shared = _SHARED[key]
 
     def method(motion: CanonicalMotion) -> tuple[np.ndarray, np.ndarray]:
@@ -158,13 +154,15 @@ def _torch_method(model_path: Path, mode: str, future: int) -> Method:
 _SHARED: dict = {}
 
 
-def get_methods(names: list[str], model_path: str | Path = DEFAULT_MODEL, future: int = 0) -> dict[str, Method]:
+def get_methods(names: list[str], model_path: str | Path = DEFAULT_MODEL, future: int = 0,
+                phases: int | None = None) -> dict[str, Method]:
+    """``phases``: the learned methods' shift-ensemble phases (None: the model's own)."""
     out: dict[str, Method] = {}
     for n in names:
         if n == "ik":
             out[n] = ik_baseline.ik_method()
         elif n in ("learned", "generator"):
-            out[n] = load_model_method(model_path, n, future)
+            out[n] = load_model_method(model_path, n, future, phases)
         else:
             raise ValueError(f"unknown method {n!r}; choose from {', '.join(METHODS)}")
     return out
@@ -261,6 +259,13 @@ def write_json(path: Path, summary: dict) -> None:
 # --------------------------------------------------------------------------- CLI
 
 
+def _phases_of(methods: dict[str, Method], asked: int | None) -> str:
+    """The learned methods' phases, for the log and the report."""
+    for shared in _SHARED.values():
+        return str(shared["rec"].phases)
+    return str(asked) if asked is not None else ("model's" if any(m != "ik" for m in methods) else "-")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sparseposer-eval", description=__doc__.split("\n\n")[0])
     p.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="checkpoint directory/.pt or .onnx (default: model/default/)")
@@ -268,6 +273,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--joint-map", type=Path, default=None, help="joint map YAML for a non-Bandai skeleton")
     p.add_argument("--method", default="learned,generator,ik", help="comma-separated: learned, generator, ik")
     p.add_argument("--future", type=int, default=0, help="future frames the learned methods may see (offline)")
+    p.add_argument("--phases", type=int, default=None,
+                   help="shift-ensemble phases of the learned methods (default: the model's; 1 is the paper's "
+                        "plain real-time inference; checkpoints only)")
     p.add_argument("--scale", type=float, default=1.0, help="evaluate on the body scaled by S")
     p.add_argument("--json", type=Path, default=None, help="write {method: {metric: {mean, std}}} here")
     p.add_argument("--report", type=Path, default=None, help="write report.md and PNG plots into this directory")
@@ -287,16 +295,20 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--future must be >= 0")
         if args.scale <= 0:
             raise ValueError("--scale must be > 0")
+        if args.phases is not None and not 1 <= args.phases <= 8:
+            raise ValueError("--phases must be in 1..8")
         files = list_bvh_files(args.data) if args.data else default_files()
         files = pick_files(files, args.max_files)
         if not files:
             raise FileNotFoundError("no BVH files to evaluate")
         joint_map = JointMap.load(args.joint_map) if args.joint_map else None
-        methods = get_methods(names, args.model, args.future)
+        methods = get_methods(names, args.model, args.future, args.phases)
     except (ValueError, FileNotFoundError, ImportError) as e:
         print(f"sparseposer-eval: {e}", file=sys.stderr)
         return 2
-    print(f"evaluating {', '.join(names)} on {len(files)} files (scale {args.scale:g}, future {args.future})", file=sys.stderr)
+    phases = _phases_of(methods, args.phases)
+    print(f"evaluating {', '.join(names)} on {len(files)} files (scale {args.scale:g}, future {args.future}, "
+          f"phases {phases})", file=sys.stderr)
     res = evaluate(methods, files, joint_map, args.scale, progress=True)
     print(format_table(res.summary, res.gt_jitter))
     print(f"{res.n_files} files, {res.n_frames} frames at {FPS:g} Hz", file=sys.stderr)
@@ -306,6 +318,7 @@ def main(argv: list[str] | None = None) -> int:
         from model.report import write_report
 
         write_report(res, args.report, meta={"model": str(args.model), "scale": args.scale, "future": args.future,
+                                             "phases": phases,
                                              "data": "validation split" if not args.data else " ".join(args.data)})
     return 0
 

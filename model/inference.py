@@ -5,6 +5,11 @@ t + k with k future frames, the paper's Ours-k), padded at the start by
 repeating the first frame as the daemon does when it starts. Only the frame
 being reconstructed goes through the learned IK. The root is placed and
 oriented from the root sensor, never predicted.
+
+With ``phases`` K > 1 (no future frames) frame t is estimated on K phases of the
+generator's stride grid and blended, as the daemon's engine does
+(tracker_daemon/shift_ensemble.py); ``phases`` defaults to the checkpoint's
+``inference_phases``.
 """
 from __future__ import annotations
 
@@ -19,6 +24,7 @@ from model.ik import split_dq
 from tracker_daemon.kinematics.dualquat import local_from_root_space_rot, sparse_from_world
 from tracker_daemon.kinematics.skeleton import PARENTS, SPARSE_JOINTS
 from tracker_daemon.motion.retarget import CanonicalMotion
+from tracker_daemon.shift_ensemble import blend_rotations, phase_windows
 
 
 def window_indices(n_frames: int, window: int, future: int = 0) -> np.ndarray:
@@ -31,8 +37,9 @@ def window_indices(n_frames: int, window: int, future: int = 0) -> np.ndarray:
 class Reconstructor:
     """A trained generator + learned IK, from a checkpoint (file or directory)."""
 
-    def __init__(self, loaded) -> None:
+    def __init__(self, loaded, phases: int | None = None) -> None:
         self.cfg = loaded.config
+        self.phases = int(phases if phases is not None else getattr(loaded.config, "inference_phases", 1))
         self.gen = loaded.generator.eval()
         self.ik = loaded.ik.eval()
         self.norm = loaded.norm
@@ -45,8 +52,8 @@ class Reconstructor:
         self.s_mean, self.s_std = f(self.norm.s_mean), f(self.norm.s_std)
 
     @classmethod
-    def load(cls, path: str | Path) -> "Reconstructor":
-        return cls(load_checkpoint(path))
+    def load(cls, path: str | Path, phases: int | None = None) -> "Reconstructor":
+        return cls(load_checkpoint(path), phases)
 
     @property
     def window(self) -> int:
@@ -99,10 +106,18 @@ class Reconstructor:
         biases = self.static_biases(offsets)
         learned = np.empty((T, len(PARENTS), 4))
         generator = np.empty_like(learned)
+        K = self.phases if future == 0 else 1  # real future frames need no extrapolated ones
         for a in range(0, T, batch_size):
             sel = idx[a : a + batch_size]
-            ik_rot, gen_rot, _ = self.infer_windows(sparse_pos[sel], sparse_rot[sel], offsets,
-                                                    frame=W - 1 - future, biases=biases)
+            if K == 1:
+                ik_rot, gen_rot, _ = self.infer_windows(sparse_pos[sel], sparse_rot[sel], offsets,
+                                                        frame=W - 1 - future, biases=biases)
+            else:
+                pw, rw = phase_windows(sparse_pos[sel], sparse_rot[sel], K)  # (N, K, W, 6, .)
+                runs = [self.infer_windows(pw[:, k], rw[:, k], offsets, frame=W - 1 - k, biases=biases)
+                        for k in range(K)]
+                ik_rot = blend_rotations(np.stack([r[0] for r in runs]))
+                gen_rot = blend_rotations(np.stack([r[1] for r in runs]))
             learned[a : a + batch_size] = local_from_root_space_rot(ik_rot, PARENTS)
             generator[a : a + batch_size] = local_from_root_space_rot(gen_rot, PARENTS)
         return learned, generator

@@ -14,6 +14,7 @@ import pytest
 from without_torch import run_without_torch
 
 from tracker_daemon import model_metadata as mm
+from tracker_daemon import shift_ensemble
 from tracker_daemon.engine import EngineError, OnnxPoseEngine
 from tracker_daemon.kinematics import quat
 from tracker_daemon.kinematics.skeleton import JOINT_NAMES, SPARSE_JOINTS
@@ -127,10 +128,19 @@ def test_engine_is_a_pose_engine_on_real_mocap(onnx_model, walk):
 
     dq = eng.infer_dq(sp[100:164], sr[100:164])
     assert dq.shape == (len(JOINT_NAMES), 8)
+    K = eng.phases
     q, d = eng.network_input(sp[100:164], sr[100:164])
-    q2, d2 = dualquat.sparse_from_world(sp[100:164], sr[100:164])
-    assert np.array_equal(q, q2) and np.array_equal(d, d2)
-    np.testing.assert_allclose(eng.run_network(q, d), dq)
+    assert q.shape == (K, 64, 6, 8) and d.shape == (K, 64, 3)
+    # phase 0 is the window itself; every phase is prepared exactly as training prepares a window
+    q0, d0 = dualquat.sparse_from_world(sp[100:164], sr[100:164])
+    assert np.array_equal(q[0], q0) and np.array_equal(d[0], d0)
+    pw, rw = shift_ensemble.phase_windows(sp[100:164], sr[100:164], K)
+    q2, d2 = dualquat.sparse_from_world(pw, rw)
+    np.testing.assert_allclose(q, q2, atol=1e-12)
+    np.testing.assert_allclose(d, d2, atol=1e-12)
+    est = eng.run_network(q, d)
+    assert est.shape == (K, len(JOINT_NAMES), 8)
+    np.testing.assert_allclose(shift_ensemble.blend(est), dq)
 
 
 def test_bad_input_is_a_clear_error(onnx_model, walk):

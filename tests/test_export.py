@@ -31,6 +31,7 @@ from model.generator import Generator
 from model.ik import LearnedIK, fk_root_space
 from model import torch_kinematics as tk
 from tracker_daemon import model_metadata as mm
+from tracker_daemon import shift_ensemble
 from tracker_daemon.engine import OnnxPoseEngine
 from tracker_daemon.kinematics import dualquat, fk
 from tracker_daemon.kinematics.skeleton import JOINT_NAMES, PARENTS, SPARSE_JOINTS
@@ -95,6 +96,25 @@ def test_graph_rewrites_equal_the_trained_modules():
             assert (dq - want_dq).abs().max().item() < 1e-5
     # the IK moved the limbs: the test sees the IK, not only the generator
     assert (want_dq - want_gen).abs().max().item() > 1e-2
+    # shift ensemble: groups of K windows, element k answering for its frame W-1-k
+    q6, d6, _ = synthetic_windows(64, n=6, seed=2)
+    ref3 = EagerReference(l, phases=3)
+    ref3.set_skeleton(offs)
+    want_dq, want_gen = ref3(q6, d6)
+    o6 = torch.as_tensor(offs)[None].expand(6, -1, -1)
+    with torch.no_grad():
+        feats = StaticGraph(l.generator, l.norm)(o6[:1])
+        for layout in ("time_major", "conv"):
+            dq, gen = RealtimeGraph(l.generator, l.ik, l.norm, phases=3, layout=layout)(
+                torch.as_tensor(q6), torch.as_tensor(d6), o6, *feats)
+            assert (gen - want_gen).abs().max().item() < 1e-5
+            assert (dq - want_dq).abs().max().item() < 1e-5
+    # element 1 of a group really is window frame 62: the plain reference on that frame agrees
+    with torch.no_grad():
+        pred = l.generator.dynamic((torch.as_tensor(q6) - ref3.qs_mean) / ref3.qs_std,
+                                   (torch.as_tensor(d6) - ref3.d_mean) / ref3.d_std,
+                                   [b.expand(6, -1) for b in ref3._biases])
+    assert (l.generator.denormalize(pred[1, 62]) - want_gen[1]).abs().max().item() < 1e-5
 
 
 def test_vector_ik_equals_learned_ik():
@@ -138,24 +158,29 @@ def test_parity_onnxruntime_vs_torch_on_real_windows(onnx_model, loaded, walk_fi
     from model.inference import Reconstructor
 
     eng = OnnxPoseEngine(onnx_model["dir"])
-    ref = EagerReference(loaded)
+    K, W = eng.phases, eng.window
+    assert K == loaded.config.inference_phases  # the files carry the checkpoint's inference
+    ref = EagerReference(loaded, K)
     rec = Reconstructor(loaded)
+    assert rec.phases == K
     worst_dq = worst_mm = 0.0
     last_offsets = None
-    for sp, sr, offsets, root in _windows([walk_file, wave_left_file, varied_file], eng.window):
+    for sp, sr, offsets, root in _windows([walk_file, wave_left_file, varied_file], W):
         if last_offsets is None or not np.array_equal(offsets, last_offsets):
             eng.set_skeleton(offsets)
             ref.set_skeleton(offsets)
             last_offsets = offsets
-        q, d = dualquat.sparse_from_world(sp, sr)
-        want = ref(q[None].astype(np.float32), d[None].astype(np.float32))[0][0].numpy().astype(float)
+        pw, rw = shift_ensemble.phase_windows(sp, sr, K)
+        q, d = dualquat.sparse_from_world(pw, rw)
+        want = shift_ensemble.blend(ref(q.astype(np.float32), d.astype(np.float32))[0].numpy().astype(float))
         got = eng.infer_dq(sp, sr)
         worst_dq = max(worst_dq, float(np.abs(got - want).max()))
         # joint positions of the posed skeleton (local rotations, FK with the user's offsets), against
         # both this reference and the project's torch real-time inference (model/inference.py)
         local = eng.infer(sp, sr)
         pg = fk.forward_kinematics(local, root, offsets, PARENTS)[0]
-        rec_rot = rec.infer_windows(sp[None], sr[None], offsets)[0][0]
+        rec_rot = shift_ensemble.blend_rotations(np.stack(
+            [rec.infer_windows(pw[k][None], rw[k][None], offsets, frame=W - 1 - k)[0][0] for k in range(K)]))
         np.testing.assert_allclose(np.abs(np.sum(rec_rot * got[:, :4], axis=-1)), 1.0, atol=1e-5)
         for ref_local in (dualquat.local_from_root_space(want, PARENTS),
                           dualquat.local_from_root_space_rot(rec_rot, PARENTS)):
@@ -174,11 +199,12 @@ def test_dynamic_batch_graph(onnx_model, loaded, walk_file):
         pytest.skip(f"{path} not exported (sparseposer-export --dynamic-batch)")
     meta = read_metadata(path)
     assert meta.batch == "dynamic" and meta.graph == mm.GRAPH_REALTIME
+    K = meta.phases
     wins = _windows([walk_file], loaded.config.window, per_file=5)
-    q, d = zip(*(dualquat.sparse_from_world(sp, sr) for sp, sr, _, _ in wins))
-    q, d = np.stack(q).astype(np.float32), np.stack(d).astype(np.float32)
+    q, d = zip(*(shift_ensemble.phase_inputs(sp, sr, K) for sp, sr, _, _ in wins))  # groups of K windows
+    q, d = np.concatenate(q).astype(np.float32), np.concatenate(d).astype(np.float32)
     offsets = wins[0][2].astype(np.float32)
-    ref = EagerReference(loaded)
+    ref = EagerReference(loaded, K)
     ref.set_skeleton(offsets)
     want = ref(q, d)[0].numpy()
     st = ort.InferenceSession(str(Path(onnx_model["dir"]) / mm.STATIC_FILE), providers=["CPUExecutionProvider"])
@@ -208,6 +234,7 @@ def test_metadata_round_trip(onnx_model, loaded):
         assert meta.config["window"] == loaded.config.window
     assert rt.graph == mm.GRAPH_REALTIME and st.graph == mm.GRAPH_STATIC
     assert rt.static_graph == mm.STATIC_FILE and rt.batch == "1"
+    assert rt.phases == loaded.config.inference_phases
     # the schema's own round trip
     assert mm.ModelMetadata.from_props(rt.to_props(), "x") == rt
 
@@ -231,11 +258,13 @@ def test_files_pass_the_checker_and_are_self_contained(onnx_model):
 def test_mac_count_sees_the_last_frame_trimming(onnx_model, loaded):
     from export.bench import count_macs
 
-    macs = count_macs(Path(onnx_model["dir"]) / mm.REALTIME_FILE)
-    last = RealtimeGraph(loaded.generator, loaded.ik, loaded.norm, last_only=True).conv_macs()
-    full = RealtimeGraph(loaded.generator, loaded.ik, loaded.norm, last_only=False).conv_macs()
+    path = Path(onnx_model["dir"]) / mm.REALTIME_FILE
+    macs = count_macs(path)
+    K = read_metadata(path).phases  # one call runs K phase windows
+    last = RealtimeGraph(loaded.generator, loaded.ik, loaded.norm, last_only=True, phases=K).conv_macs()
+    full = RealtimeGraph(loaded.generator, loaded.ik, loaded.norm, last_only=False, phases=K).conv_macs()
     # the graph's count = the planned convolutions + a little (upsampling, IK MLPs, quaternion algebra)
-    assert last <= macs["dense"] < last + 0.5e6
+    assert K * last <= macs["dense"] < K * (last + 0.5e6)
     assert full > 3 * last
     assert macs["nonzero"] <= macs["dense"]
 

@@ -76,3 +76,25 @@ def test_reconstruct_sequence_selects_mode_and_checks_future(tiny):
     assert np.allclose(a, g)
     with pytest.raises(ValueError, match="future frames"):
         rec.reconstruct_sequence(sp, sr, motion.offsets, future=64)
+
+
+def test_shift_ensemble_is_causal_and_keeps_the_root(tiny):
+    import copy
+
+    rec, motion = tiny
+    rec3 = copy.copy(rec)
+    rec3.phases = 3
+    pos, rot = motion.world()
+    sp, sr = pos[:90, SPARSE_JOINTS], rot[:90, SPARSE_JOINTS]
+    learned, generator = rec3.reconstruct_both(sp, sr, motion.offsets)
+    plain, _ = rec.reconstruct_both(sp, sr, motion.offsets)
+    assert not np.allclose(learned, plain, atol=1e-4)  # the ensemble is a different estimate
+    sp2 = sp.copy()
+    sp2[70:] += 0.3
+    learned2, _ = rec3.reconstruct_both(sp2, sr, motion.offsets)
+    assert np.allclose(learned2[:70], learned[:70], atol=1e-5)  # extrapolated frames, not future ones
+    assert quat.angle_between(learned[:, 0], sr[:, 0]).max() < 1e-5
+    # with real future frames (Ours-k) no extrapolation is needed: phases do not apply
+    f3, _ = rec3.reconstruct_both(sp, sr, motion.offsets, future=3)
+    f1, _ = rec.reconstruct_both(sp, sr, motion.offsets, future=3)
+    assert np.allclose(f3, f1)

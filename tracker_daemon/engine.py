@@ -11,7 +11,10 @@
   does (``dualquat.sparse_from_world``: root-space DQs with the window's sign
   convention, and the displacement), runs the real-time graph (normalisation
   folded in; generator, then the learned IK on the last frame) and turns the
-  output DQs into local rotations (``dualquat.local_from_root_space``).
+  output DQs into local rotations (``dualquat.local_from_root_space``);
+* with a shift-ensemble model (metadata ``phases`` K > 1) the window becomes K
+  phase windows (``shift_ensemble.phase_windows``), one graph call estimates the
+  current frame K times, and the estimates are blended (``shift_ensemble.blend``).
 
 onnxruntime runs single-threaded by default (``threads=1``) so that the engine
 coexists with SteamVR and a game; ``threads`` raises the intra-op thread count.
@@ -24,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tracker_daemon import shift_ensemble
 from tracker_daemon.kinematics import dualquat, quat
 from tracker_daemon.kinematics.skeleton import JOINT_NAMES, PARENTS, SPARSE_JOINTS
 from tracker_daemon.model_metadata import (
@@ -139,6 +143,7 @@ class OnnxPoseEngine:
         self.metadata = meta = _metadata(self._rt, path)
         meta.validate(path.name, graph=GRAPH_REALTIME, window=self.window)
         self.batch_dynamic = meta.batch == "dynamic"
+        self.phases = int(meta.phases)
         static_path = Path(static_model) if static_model is not None else path.with_name(meta.static_graph or STATIC_FILE)
         self.static_path = static_path
         self._st = _open(static_path, 1)
@@ -175,13 +180,15 @@ class OnnxPoseEngine:
         if not np.isfinite(offsets).all():
             raise ValueError("offsets: not finite")
         o = np.ascontiguousarray(offsets[None])
+        self._offsets_k = np.ascontiguousarray(np.repeat(o, self.phases, axis=0))
         feats = self._st.run(None, {IN_OFFSETS: o})
         self._feed = {IN_OFFSETS: o, **{n: np.ascontiguousarray(f, dtype=np.float32)
                                         for n, f in zip(self._static_names, feats)}}
         self._prev = None
 
     def network_input(self, sparse_pos: np.ndarray, sparse_rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """World transforms (W, 6, 3), (W, 6, 4) -> (q_sparse (W, 6, 8), displacement (W, 3)), as in training."""
+        """World transforms (W, 6, 3), (W, 6, 4) -> (q_sparse (K, W, 6, 8), displacement (K, W, 3)) of
+        the K phase windows (K = 1: the window itself), each prepared as in training."""
         sparse_pos = np.asarray(sparse_pos, dtype=float)
         sparse_rot = np.asarray(sparse_rot, dtype=float)
         W, S = self.window, len(SPARSE_JOINTS)
@@ -191,26 +198,32 @@ class OnnxPoseEngine:
             raise ValueError(f"sparse_rot: expected shape ({W}, {S}, 4), found {sparse_rot.shape}")
         if not (np.isfinite(sparse_pos).all() and np.isfinite(sparse_rot).all()):
             raise ValueError("sparse input: not finite")
-        return dualquat.sparse_from_world(sparse_pos, sparse_rot)
+        return shift_ensemble.phase_inputs(sparse_pos, sparse_rot, self.phases)
 
     def run_network(self, q_sparse: np.ndarray, displacement: np.ndarray, with_generator: bool = False):
-        """The real-time graph on one prepared window: -> output DQs (J, 8) [, generator DQs (J, 8)]."""
+        """The real-time graph on the K prepared phase windows (K, W, 6, 8), (K, W, 3) -> the K
+        estimates of the current frame: output DQs (K, J, 8) [, generator DQs (K, J, 8)]."""
         if self._feed is None:
             raise RuntimeError("OnnxPoseEngine: call set_skeleton(offsets) first")
         feed = dict(self._feed)
-        feed[IN_Q_SPARSE] = np.ascontiguousarray(q_sparse, dtype=np.float32).reshape(1, self.window, -1, 8)
-        feed[IN_DISPLACEMENT] = np.ascontiguousarray(displacement, dtype=np.float32).reshape(1, self.window, 3)
+        K, W = self.phases, self.window
+        if K > 1:
+            feed[IN_OFFSETS] = self._offsets_k
+        feed[IN_Q_SPARSE] = np.ascontiguousarray(q_sparse, dtype=np.float32).reshape(K, W, -1, 8)
+        feed[IN_DISPLACEMENT] = np.ascontiguousarray(displacement, dtype=np.float32).reshape(K, W, 3)
         t0 = time.perf_counter()
         outs = self._rt.run([OUT_DQ, OUT_GENERATOR_DQ] if with_generator else [OUT_DQ], feed)
         self.last_ms = (time.perf_counter() - t0) * 1000.0
         if with_generator:
-            return outs[0][0].astype(float), outs[1][0].astype(float)
-        return outs[0][0].astype(float)
+            return outs[0].astype(float), outs[1].astype(float)
+        return outs[0].astype(float)
 
     def infer_dq(self, sparse_pos: np.ndarray, sparse_rot: np.ndarray) -> np.ndarray:
-        """The raw output: root-space DQs (J, 8) of the current frame after the learned IK."""
+        """The raw output: root-space DQs (J, 8) of the current frame after the learned IK (the
+        blend of the K phase estimates)."""
         q, d = self.network_input(sparse_pos, sparse_rot)
-        return self.run_network(q, d)
+        out = self.run_network(q, d)
+        return out[0] if self.phases == 1 else shift_ensemble.blend(out)
 
     def infer(self, sparse_pos: np.ndarray, sparse_rot: np.ndarray) -> np.ndarray:
         """Local rotations (J, 4) of the current (last) frame."""
@@ -221,4 +234,5 @@ class OnnxPoseEngine:
     def describe(self) -> str:
         m = self.metadata
         return (f"SparsePoser ONNX {self.path.name} ({m.model_version}, window {m.window}, "
+                f"{self.phases} phase{'s' if self.phases != 1 else ''}, "
                 f"{self.threads} thread{'s' if self.threads != 1 else ''})")

@@ -16,6 +16,11 @@ Two graphs make one model (see ``benchmarks/inference.md``):
   ``dq`` (B, J, 8) the full body's root-space dual quaternions of the window's
   last frame after the learned IK, and ``generator_dq`` (B, J, 8) before it.
   B is 1 (``batch`` "1") or symbolic (``batch`` "dynamic").
+
+  With ``phases`` K > 1 (the shift ensemble, tracker_daemon/shift_ensemble.py) the
+  batch comes in groups of K windows of one moment (B = K for ``batch`` "1") and
+  element k of a group gives its window's frame W-1-k; the caller blends the K.
+  Files without the field have K = 1.
 """
 from __future__ import annotations
 
@@ -72,6 +77,7 @@ class ModelMetadata:
     static_outputs: list[str] = field(default_factory=list)
     opset: int = 0
     producer: str = ""
+    phases: int = 1  # shift-ensemble phases (realtime graphs)
     config: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, str] = field(default_factory=dict)  # any other metadata_props, as found
 
@@ -97,6 +103,7 @@ class ModelMetadata:
             "static_outputs": json.dumps(list(self.static_outputs)),
             "opset": str(int(self.opset)),
             "producer": self.producer,
+            "phases": str(int(self.phases)),
             "config": json.dumps(self.config, sort_keys=True),
         }
         props.update({k: v for k, v in self.extra.items() if k not in props})
@@ -115,7 +122,7 @@ class ModelMetadata:
                                 f"{', '.join(map(str, SUPPORTED_FORMAT_VERSIONS))}, found {fv} (unknown format version)")
         known = {"format", "format_version", "graph", "batch", "joint_names", "parents", "reference_offsets",
                  "sparse_joints", "sparse_joint_names", "window", "fps", "future_frames", "model_version",
-                 "training_split_hash", "static_graph", "static_outputs", "opset", "producer", "config"}
+                 "training_split_hash", "static_graph", "static_outputs", "opset", "producer", "config", "phases"}
         return cls(
             graph=_parse(props, "graph", str, source),
             joint_names=_parse(props, "joint_names", _json_list(str), source),
@@ -133,6 +140,7 @@ class ModelMetadata:
             static_outputs=_parse(props, "static_outputs", _json_list(str), source) if "static_outputs" in props else [],
             opset=int(props.get("opset", "0") or 0),
             producer=props.get("producer", ""),
+            phases=_parse(props, "phases", int, source) if "phases" in props else 1,
             config=json.loads(props["config"]) if props.get("config") else {},
             extra={k: v for k, v in props.items() if k not in known},
         )
@@ -189,6 +197,8 @@ class ModelMetadata:
                 raise bad("reference_offsets", f"{exp[j].tolist()} at joint {j}", f"{found[j].tolist()}")
         if self.fps <= 0:
             raise bad("fps", "a positive frame rate", self.fps)
+        if not 1 <= self.phases <= max(1, self.window // 2):
+            raise bad("phases", f"1..{max(1, self.window // 2)}", self.phases)
 
 
 def _parse(props: Mapping[str, str], name: str, kind, source: str):
