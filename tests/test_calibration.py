@@ -398,7 +398,11 @@ def test_cli_overwrites_only_on_success(synth_logs, frames0, tmp_path, capsys):
     assert _cli("--log", str(synth_logs[0][0]), "--out", str(out), "--roles", f"{s}=waist") == 0
     text = capsys.readouterr().out
     assert s in text and "height" in text and f"wrote {out}" in text
+    assert "nod and shake your head and roll both wrists" in text and text.count("(pivot)") == 3
     assert load_calibration(out).devices["Hips"].serial == s
+    assert _cli("--log", str(synth_logs[0][0]), "--out", str(out), "--no-pivot") == 0
+    text = capsys.readouterr().out
+    assert "(pivot)" not in text and "roll both wrists" not in text
     assert not list(tmp_path.glob(".cal.yaml.*"))
     assert _cli("--log", str(tmp_path / "nope.jsonl"), "--out", str(out)) == 1
     assert config_dir().name == "sparseposer"
