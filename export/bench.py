@@ -201,7 +201,6 @@ def run_bench(checkpoint, realtime_path: str | Path, static_path: str | Path, *,
     ref = EagerReference(loaded, engine.phases)
     ref.set_skeleton(offsets)
     base_feed = dict(engine._feed)
-    base_feed[mm.IN_OFFSETS] = engine._offsets_k
 
     def ort_fn(session):
         def f(i):

@@ -180,10 +180,10 @@ class OnnxPoseEngine:
         if not np.isfinite(offsets).all():
             raise ValueError("offsets: not finite")
         o = np.ascontiguousarray(offsets[None])
-        self._offsets_k = np.ascontiguousarray(np.repeat(o, self.phases, axis=0))
         feats = self._st.run(None, {IN_OFFSETS: o})
-        self._feed = {IN_OFFSETS: o, **{n: np.ascontiguousarray(f, dtype=np.float32)
-                                        for n, f in zip(self._static_names, feats)}}
+        # The real-time graph takes one skeleton per window: K copies for the K phase windows.
+        self._feed = {IN_OFFSETS: np.ascontiguousarray(np.repeat(o, self.phases, axis=0)),
+                      **{n: np.ascontiguousarray(f, dtype=np.float32) for n, f in zip(self._static_names, feats)}}
         self._prev = None
 
     def network_input(self, sparse_pos: np.ndarray, sparse_rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -207,8 +207,6 @@ class OnnxPoseEngine:
             raise RuntimeError("OnnxPoseEngine: call set_skeleton(offsets) first")
         feed = dict(self._feed)
         K, W = self.phases, self.window
-        if K > 1:
-            feed[IN_OFFSETS] = self._offsets_k
         feed[IN_Q_SPARSE] = np.ascontiguousarray(q_sparse, dtype=np.float32).reshape(K, W, -1, 8)
         feed[IN_DISPLACEMENT] = np.ascontiguousarray(displacement, dtype=np.float32).reshape(K, W, 3)
         t0 = time.perf_counter()
