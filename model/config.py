@@ -1,7 +1,7 @@
 """Hyperparameters of the SparsePoser model and its training, saved in every checkpoint."""
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 
 
 @dataclass

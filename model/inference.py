@@ -20,7 +20,6 @@ import torch
 
 from model import torch_kinematics as tk
 from model.checkpoint import load_checkpoint
-from model.ik import split_dq
 from tracker_daemon.kinematics.dualquat import local_from_root_space_rot, sparse_from_world
 from tracker_daemon.kinematics.skeleton import PARENTS, SPARSE_JOINTS
 from tracker_daemon.motion.retarget import CanonicalMotion

@@ -15,7 +15,7 @@ import pytest
 import yaml
 
 from calibration import solver
-from calibration.apply import SPARSE_ROLES, Calibration
+from calibration.apply import SPARSE_ROLES
 from calibration.calibfile import CalibrationFileError, load_calibration, write_calibration
 from calibration.cli import add_calibrate_parser, config_dir, run_calibrate
 from calibration.session import CalibrationSession, SessionConfig
@@ -270,7 +270,6 @@ def _move(serial, dp):
 
 
 def test_not_a_tpose(frames0, synth_logs):
-    gt = synth_logs[0][1]
     frames = frames0[:150]
     res = calibrate(frames)
     left = quat.rotate(quat.from_yaw(np.array(res.yaw)), np.array([1.0, 0, 0]))
