@@ -47,6 +47,9 @@ class DeviceOffset:
     joint: str  # the canonical joint it drives
     translation: np.ndarray  # (3,) the joint's position in the device's frame (m)
     rotation: np.ndarray  # (4,) w x y z, the joint's rotation in the device's frame
+    # How the pivot step went for this device (head and hands), for the record and for bug
+    # reports: {"used": bool, "distance_cm", "rms_mm", "turn_deg", "problem"}; None: no pivot step.
+    pivot: dict | None = None
 
     def matrix(self) -> np.ndarray:
         m = np.eye(4)

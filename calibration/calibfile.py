@@ -11,11 +11,16 @@
     dimensions: {height: 1.75, arm_span: 1.74, hip_height: 0.95, eye_height: 1.64, ...}
     placement: {root: [x, y, z], yaw_deg: 12.0}
     devices:
-      Head: {serial: LHR-..., class: HMD, joint: Head, translation: [x, y, z], rotation: [w, x, y, z]}
+      Head: {serial: LHR-..., class: HMD, joint: Head, translation: [x, y, z], rotation: [w, x, y, z],
+             pivot: {used: true, distance_cm: 9.8, rms_mm: 2.1, turn_deg: 14.0, frames: 150, problem: ''}}
       ...
 
 ``translation``/``rotation`` are the device-to-joint offset: the joint's pose in
-the device's frame, so that ``joint = device x offset`` every frame.
+the device's frame, so that ``joint = device x offset`` every frame. ``pivot``
+(head and hands, when the pivot step ran) records how that step went: whether
+the measured joint was used, or the problem that made the device fall back to a
+typical mount. It is informational: the offsets alone drive the daemon, and a
+file without it (older, or calibrated with ``--no-pivot``) is just as valid.
 
 Writing is atomic (a temporary file beside the target, renamed over it);
 loading validates everything and raises :class:`CalibrationFileError`, whose
@@ -79,6 +84,8 @@ def to_dict(cal: Any) -> dict[str, Any]:
             "translation": _vec(d.translation),
             "rotation": _vec(d.rotation, 7),
         }
+        if d.pivot is not None:
+            doc["devices"][role]["pivot"] = dict(d.pivot)
     if cal.warnings:
         doc["warnings"] = list(cal.warnings)
     return doc
@@ -207,9 +214,12 @@ def load_calibration(path: str | Path):
         nq = np.linalg.norm(q)
         if abs(nq - 1.0) > 1e-3:
             raise CalibrationFileError(path, f"{f}.rotation", f"must be a unit quaternion (w, x, y, z), norm {nq:.4f}")
+        pivot = d.get("pivot")
+        if pivot is not None and not isinstance(pivot, dict):
+            raise CalibrationFileError(path, f"{f}.pivot", f"must be a mapping, found {type(pivot).__name__}")
         devices[role] = DeviceOffset(
             role=role, serial=serial, device_class=str(d.get("class", "")), joint=joint,
-            translation=t, rotation=q / nq,
+            translation=t, rotation=q / nq, pivot=pivot,
         )
     warnings = doc.get("warnings") or []
     if not isinstance(warnings, list):

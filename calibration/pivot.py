@@ -51,6 +51,18 @@ class Pivot:
     def ok(self) -> bool:
         return not self.problem
 
+    def summary(self) -> dict:
+        """What the calibration file records of this fit (plain numbers, YAML-friendly)."""
+        finite = np.isfinite(self.rms_m)
+        return {
+            "used": self.ok,
+            "distance_cm": round(float(np.linalg.norm(self.local)) * 100, 2),
+            "rms_mm": round(self.rms_m * 1000, 2) if finite else None,
+            "turn_deg": round(float(np.degrees(np.arcsin(min(self.spread, 1.0)))), 1),
+            "frames": int(self.n_frames),
+            "problem": self.problem,
+        }
+
 
 def fit_pivot(matrices: np.ndarray, role: str = "") -> Pivot:
     """Fit the pivot of device poses ``matrices`` (N, 3, 4) (rotation | position)."""

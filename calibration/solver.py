@@ -167,6 +167,7 @@ class CalibrationResult:
             role: DeviceOffset(
                 role=role, serial=d.serial, device_class=d.device_class, joint=ROLE_JOINT[role],
                 translation=self.offsets[role][0].copy(), rotation=self.offsets[role][1].copy(),
+                pivot=self.pivots[role].summary() if role in self.pivots else None,
             )
             for role, d in self.roles.items()
         }

@@ -342,6 +342,17 @@ def test_file_round_trip_and_apply(synth_logs, tmp_path):
     fresh = load_calibration(out)
     sj = fresh.apply(FrameSample(t=0.0, devices=[]))
     assert sj.status == ["missing"] * 6 and np.all(np.isfinite(sj.positions))
+    # The pivot step is on record, per device: used for head and hands, absent for the trackers.
+    doc = yaml.safe_load(out.read_text())
+    for role in solver.ROLES:
+        piv = doc["devices"][role].get("pivot")
+        if role in ("Head", "LeftHand", "RightHand"):
+            assert piv["used"] is True and piv["problem"] == "" and piv["frames"] >= 100
+            assert 2 <= piv["distance_cm"] <= 25 and 0 < piv["rms_mm"] < 25
+            assert back.devices[role].pivot == piv
+            np.testing.assert_allclose(np.linalg.norm(back.devices[role].translation) * 100, piv["distance_cm"], atol=0.01)
+        else:
+            assert piv is None and back.devices[role].pivot is None
 
 
 def _write_doc(path: Path, doc) -> Path:
@@ -364,6 +375,8 @@ def test_bad_calibration_files(synth_logs, tmp_path):
     cases.append((d, r"devices\.Head\.rotation: must be a list of 4 numbers"))
     d = copy.deepcopy(doc); d["format"] = "something-else"
     cases.append((d, r"format: not a calibration file"))
+    d = copy.deepcopy(doc); d["devices"]["RightHand"]["pivot"] = "yes"
+    cases.append((d, r"devices\.RightHand\.pivot: must be a mapping, found str"))
     for i, (d, msg) in enumerate(cases):
         p = _write_doc(tmp_path / ("v2.yaml" if i == 0 else f"bad{i}.yaml"), d)
         with pytest.raises(CalibrationFileError, match=msg) as e:
