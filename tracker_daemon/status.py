@@ -10,8 +10,9 @@ on a terminal only; elsewhere one line every ``plain_interval_s``), e.g.::
 
     59.9 Hz  tick p50 1.21 ms p99 2.40 ms  overruns 0  hmd ok  lhand ok  rhand held  hip ok  lfoot ok  rfoot ok
 
-Resident memory: ``/proc/self/statm`` on Linux, ``resource.getrusage`` maxrss
-elsewhere on POSIX (peak, not current), none on Windows (no psutil here).
+Resident memory: ``/proc/self/statm`` on Linux, the working set from
+``K32GetProcessMemoryInfo`` on Windows (through ctypes: no psutil needed),
+``resource.getrusage`` maxrss elsewhere on POSIX (peak, not current).
 """
 from __future__ import annotations
 
@@ -40,13 +41,47 @@ def rss_bytes() -> int | None:
         except (OSError, ValueError, IndexError, AttributeError):
             return None
     if sys.platform == "win32":
-        return None
+        return _windows_working_set()
     try:
         import resource  # POSIX only
 
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         return int(peak) if sys.platform == "darwin" else int(peak) * 1024
     except (ImportError, OSError, ValueError):
+        return None
+
+
+_win_memory_info: tuple | None = None  # (function, process handle, counters struct), made once
+
+
+def _windows_working_set() -> int | None:
+    """The process's working set (Windows' resident memory), or None if the call is unavailable."""
+    global _win_memory_info
+    try:
+        if _win_memory_info is None:
+            import ctypes
+            from ctypes import wintypes
+
+            class ProcessMemoryCounters(ctypes.Structure):  # PROCESS_MEMORY_COUNTERS, psapi.h
+                _fields_ = [("cb", wintypes.DWORD), ("PageFaultCount", wintypes.DWORD)] + [
+                    (name, ctypes.c_size_t) for name in (
+                        "PeakWorkingSetSize", "WorkingSetSize", "QuotaPeakPagedPoolUsage",
+                        "QuotaPagedPoolUsage", "QuotaPeakNonPagedPoolUsage", "QuotaNonPagedPoolUsage",
+                        "PagefileUsage", "PeakPagefileUsage")]
+
+            kernel32 = ctypes.WinDLL("kernel32")  # type: ignore[attr-defined]
+            kernel32.GetCurrentProcess.restype = wintypes.HANDLE
+            fn = kernel32.K32GetProcessMemoryInfo  # kernel32 since Windows 7: no psapi.dll needed
+            fn.argtypes = [wintypes.HANDLE, ctypes.POINTER(ProcessMemoryCounters), wintypes.DWORD]
+            fn.restype = wintypes.BOOL
+            counters = ProcessMemoryCounters()
+            counters.cb = ctypes.sizeof(counters)
+            _win_memory_info = (fn, kernel32.GetCurrentProcess(), counters)
+        fn, handle, counters = _win_memory_info
+        if not fn(handle, counters, counters.cb):
+            return None
+        return int(counters.WorkingSetSize)
+    except (OSError, AttributeError, ImportError, ValueError):
         return None
 
 
