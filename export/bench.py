@@ -110,7 +110,6 @@ def count_macs(path: str | Path) -> dict:
 
 def matmul_rate(n: int = 512, iterations: int = 20) -> float:
     """Single-thread onnxruntime MatMul (n x n) @ (n x n), GMAC/s (best of the runs)."""
-    import onnx
     import onnxruntime as ort
     from onnx import TensorProto, helper
 

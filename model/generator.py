@@ -44,7 +44,7 @@ from model.skeletal import (
     neighbour_lists,
     pool_hierarchy,
 )
-from tracker_daemon.kinematics.skeleton import N_JOINTS, PARENTS, SPARSE_JOINTS
+from tracker_daemon.kinematics.skeleton import PARENTS, SPARSE_JOINTS
 
 DQ = 8  # channels per joint at the finest level: one dual quaternion
 

@@ -159,6 +159,11 @@ def test_flags_override_dimensions(synth_logs):
     right = {serial_of(gt, r): r for r in ("LeftFoot", "RightFoot", "Hips")}
     res2 = calibrate(frames, overrides=right)
     assert {r: d.serial for r, d in res2.roles.items()} == {r: serial_of(gt, r) for r in solver.ROLES}
+    swapped = {serial_of(gt, "LeftFoot"): "RightFoot", serial_of(gt, "RightFoot"): "LeftFoot"}
+    res3 = calibrate(frames, overrides=swapped, force=True)  # feet "crossed": a T-pose check, forced past
+    assert res3.roles["LeftFoot"].serial == serial_of(gt, "RightFoot")
+    assert res3.roles["RightFoot"].serial == serial_of(gt, "LeftFoot")
+    assert res3.roles["Hips"].serial == serial_of(gt, "Hips")
 
 
 # ----------------------------------------------------------------------------- pivot step
@@ -348,9 +353,9 @@ def test_file_round_trip_and_apply(synth_logs, tmp_path):
         piv = doc["devices"][role].get("pivot")
         if role in ("Head", "LeftHand", "RightHand"):
             assert piv["used"] is True and piv["problem"] == "" and piv["frames"] >= 100
-            assert 2 <= piv["distance_cm"] <= 25 and 0 < piv["rms_mm"] < 25
+            true_cm = np.linalg.norm(true_offset(gt, role)[0]) * 100  # the joint's true distance from the device
+            assert abs(piv["distance_cm"] - true_cm) < 1.5 and 0 < piv["rms_mm"] < 25 and piv["turn_deg"] >= 9.7
             assert back.devices[role].pivot == piv
-            np.testing.assert_allclose(np.linalg.norm(back.devices[role].translation) * 100, piv["distance_cm"], atol=0.01)
         else:
             assert piv is None and back.devices[role].pivot is None
 
@@ -407,11 +412,18 @@ def test_cli_overwrites_only_on_success(synth_logs, frames0, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "missing device: no pelvis tracker" in err and "was not changed" in err
     assert out.read_text() == "previous calibration\n"
-    assert _cli("--log", str(synth_logs[0][0]), "--out", str(out), "--roles", f"{s}=waist") == 0
+    lf, rf = serial_of(gt, "LeftFoot"), serial_of(gt, "RightFoot")
+    assert _cli("--log", str(synth_logs[0][0]), "--out", str(out), "--roles", f"{lf}=right_foot,{rf}=LeftFoot",
+                "--force") == 0  # a wrong mapping is obeyed (the user said so); "waist"-style aliases too
     text = capsys.readouterr().out
-    assert s in text and "height" in text and f"wrote {out}" in text
+    assert lf in text and "height" in text and f"wrote {out}" in text
     assert "nod and shake your head and roll both wrists" in text and text.count("(pivot)") == 3
-    assert load_calibration(out).devices["Hips"].serial == s
+    back = load_calibration(out)
+    assert back.devices["RightFoot"].serial == lf and back.devices["LeftFoot"].serial == rf
+    assert back.devices["Hips"].serial == s
+    assert _cli("--log", str(synth_logs[0][0]), "--out", str(out), "--roles", f"{s}=waist") == 0
+    assert load_calibration(out).devices["Hips"].serial == s and load_calibration(out).devices["LeftFoot"].serial == lf
+    capsys.readouterr()
     assert _cli("--log", str(synth_logs[0][0]), "--out", str(out), "--no-pivot") == 0
     text = capsys.readouterr().out
     assert "(pivot)" not in text and "roll both wrists" not in text

@@ -168,17 +168,20 @@ def test_pacer_margin_grows_where_sleeps_overshoot():
     assert p.overruns <= 5
 
 
-def test_pacer_real_clock_holds_60hz():
+def test_pacer_real_clock_never_early():
+    """On the real clock and sleep, no tick starts before its absolute deadline, and the slots are
+    consecutive while the work is short. (How tightly 60 Hz is held is measured by `bench`.)"""
     p = Pacer(60.0)
     p.start()
-    t = []
-    for _ in range(60):
-        p.wait()
-        t.append(time.perf_counter())
+    slots = []
+    for _ in range(30):
+        late = p.wait()
+        now = time.perf_counter()
+        assert late >= 0 and now >= p.deadline()
+        slots.append(p.k)
         p.finish()
-    d = np.diff(t)
-    assert abs(np.mean(d) - 1 / 60) < 0.001
-    assert t[-1] - t[0] == pytest.approx(59 / 60, abs=0.01)
+    assert slots[0] == 0 and all(b > a for a, b in zip(slots, slots[1:]))
+    assert slots[-1] - p.missed == 29  # skipped slots are only those a (rare) stall made us miss
 
 
 # --------------------------------------------------------------------------- tracking loss
@@ -295,6 +298,9 @@ def test_config_unknown_key_and_wrong_type_name_file_and_key(tmp_path):
         load_config(f)
     f.write_text("outputs:\n  - kind: vmc\n    colour: red\n")
     with pytest.raises(ConfigError, match=r"outputs\[0\]\.colour: unknown option"):
+        load_config(f)
+    f.write_text("outputs:\n  - {kind: vmc, host: vmc..local}\n")
+    with pytest.raises(ConfigError, match=r"cfg.yaml: outputs\[0\]\.host: 'vmc..local' is not a valid host name"):
         load_config(f)
     f.write_text("quiet: 1\n")
     with pytest.raises(ConfigError, match="quiet: must be true or false"):
@@ -562,10 +568,12 @@ def test_a_blocked_console_does_not_stall_the_tick():
     import threading
 
     release = threading.Event()
+    entered = threading.Event()
 
     class BlockedConsole(io.StringIO):
         def write(self, s):
-            release.wait(5.0)
+            entered.set()
+            release.wait()  # blocked until the test lets go: for as long as the user selects
             return super().write(s)
 
     st = TickStats()
@@ -574,10 +582,18 @@ def test_a_blocked_console_does_not_stall_the_tick():
         st.add_tick(1.0, 0.5, now=i / 60)
     console = BlockedConsole()
     status = StatusLine(stream=console, quiet=False, plain_interval_s=0.0)
-    t0 = time.perf_counter()
-    for k in range(5):
-        status.update(st, {"hmd": "ok"}, now=1e9 + k)
-    assert time.perf_counter() - t0 < 0.5  # the ticks went on while the console was blocked
-    release.set()
+
+    def ticks():
+        for k in range(5):
+            status.update(st, {"hmd": "ok"}, now=1e9 + k)
+
+    loop = threading.Thread(target=ticks, daemon=True)
+    loop.start()
+    loop.join(timeout=30)  # a synchronous write would hold the loop here until the timeout
+    try:
+        assert entered.wait(timeout=30)  # the console write did happen, and is blocked
+        assert not loop.is_alive()  # the ticks went on (all five returned) while the console was blocked
+    finally:
+        release.set()
     status.flush()
     assert "Hz" in console.getvalue()

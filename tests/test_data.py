@@ -7,9 +7,7 @@ from model.data import (
     NormStats, WindowSampler, list_bvh_files, load_motions, mirror_motion, scale_body, split_files, split_hash,
     window_starts,
 )
-from tracker_daemon.kinematics import quat
 from tracker_daemon.kinematics.skeleton import JOINT_INDEX, N_JOINTS
-from tracker_daemon.motion.resample import resample
 from tracker_daemon.motion.retarget import load_canonical
 
 
@@ -80,15 +78,24 @@ def test_sampler_batches_and_norm_stats(data_dir, tmp_path):
     assert np.allclose(back.q_std, stats.q_std) and (back.q_std > 0).all()
 
 
-def test_cache_is_faster_than_parsing(data_dir, tmp_path):
-    import time
+def test_cache_is_read_back_and_invalidated(data_dir, tmp_path, caplog):
+    """The second load comes from the cache (same motions), and a changed file list misses it.
+    How much faster that is is a benchmark's business (benchmarks/data_cache.py), not a test's."""
+    import logging
 
-    files = sorted((data_dir / "dataset-2").glob("dataset-2_run_normal_*.bvh.gz"))[:20]
-    t0 = time.perf_counter()
-    load_motions(files, cache_dir=tmp_path)
-    parse = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    load_motions(files, cache_dir=tmp_path)
-    cached = time.perf_counter() - t0
-    print(f"first parse {parse:.2f} s, cached load {cached:.3f} s for {len(files)} files")
-    assert cached < parse
+    files = sorted((data_dir / "dataset-2").glob("dataset-2_run_normal_*.bvh.gz"))[:6]
+    with caplog.at_level(logging.INFO, logger="model.data"):
+        first = load_motions(files, cache_dir=tmp_path)
+        caches = list(tmp_path.glob("motions-*.npz"))
+        assert len(caches) == 1 and "from cache" not in caplog.text
+        mtime = caches[0].stat().st_mtime_ns
+        caplog.clear()
+        again = load_motions(files, cache_dir=tmp_path)
+        assert "from cache" in caplog.text and caches[0].stat().st_mtime_ns == mtime
+    assert [m.source for m in again] == [m.source for m in first]
+    for a, b in zip(first, again):
+        np.testing.assert_allclose(b.rotations, a.rotations, atol=1e-6)  # stored as float32
+        np.testing.assert_allclose(b.root_positions, a.root_positions, atol=1e-5)
+        np.testing.assert_allclose(b.offsets, a.offsets, atol=1e-6)
+    load_motions(files[:5], cache_dir=tmp_path)  # another file list: its own cache entry
+    assert len(list(tmp_path.glob("motions-*.npz"))) == 2

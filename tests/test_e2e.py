@@ -43,25 +43,19 @@ MODEL = Path(os.environ.get("SPARSEPOSER_TEST_MODEL", REPO / "model" / "default"
 # Across a tracking loss and its return, no joint of the lost device's limb may move more per frame than
 # the truth's fastest per-frame motion in that stretch plus this (a snap back would be tens of cm).
 JUMP_SLACK_M = 0.05
-# Stated bounds (cm): mean joint position error over the motion, of what arrives on the wire.
-PRODUCT_BOUND_CM = 4.0
-IK_BOUND_CM = 5.0
-
-
-def have_onnx_model() -> bool:
-    try:
-        import tracker_daemon.engine  # noqa: F401
-    except ImportError:
-        return False
-    return MODEL.exists() and any(MODEL.glob("*.onnx"))
+# Stated bounds (cm): mean joint position error over the motion, of what arrives on the wire. Measured on
+# examples/varied with the shipped model: 1.64 cm (product, ONNX), 2.24 cm (the IK-baseline daemon); the
+# bounds leave ~30 % for another platform's onnxruntime, and the product's is below what the IK daemon does.
+PRODUCT_BOUND_CM = 2.1
+IK_BOUND_CM = 3.0
 
 
 def product_engine():
-    if have_onnx_model():
-        from tracker_daemon.engine import OnnxPoseEngine
+    """The product: the bundled ONNX model (committed; a missing one is a failure, not a skip)."""
+    from tracker_daemon.engine import OnnxPoseEngine
 
-        return OnnxPoseEngine(MODEL, threads=1)
-    return IKPoseEngine()
+    assert any(MODEL.glob("*.onnx")), f"no ONNX model in {MODEL}"
+    return OnnxPoseEngine(MODEL, threads=1)
 
 
 class TPoseEngine:
@@ -168,6 +162,11 @@ def varied_tpose_run():
     return run_log(VARIED, TPoseEngine())
 
 
+@pytest.fixture(scope="module")
+def varied_ik_run():
+    return run_log(VARIED, IKPoseEngine())  # the fallback engine, and the yardstick (~20 s: numpy IK)
+
+
 # --------------------------------------------------------------------------- accuracy
 
 
@@ -175,8 +174,7 @@ def test_reconstruction_beats_tpose(varied_run, varied_tpose_run):
     err = score(varied_run)
     err_t = score(varied_tpose_run)
     print(f"mean joint error over the wire: product engine {err * 100:.2f} cm, T-pose-only {err_t * 100:.2f} cm")
-    bound = PRODUCT_BOUND_CM if have_onnx_model() else IK_BOUND_CM
-    assert err * 100 < bound
+    assert err * 100 < PRODUCT_BOUND_CM
     assert err < 0.5 * err_t  # clearly better than a T-pose-only daemon
 
 
@@ -188,14 +186,13 @@ def test_wire_matches_what_the_daemon_built(varied_run):
         assert np.abs(pos - varied_run.sent_pos[i]).max() < 1e-4
 
 
-@pytest.mark.skipif(not have_onnx_model(), reason="no ONNX model bundled yet: the product engine is the IK one")
-def test_onnx_engine_beats_ik_engine(varied_run):
-    n = 500  # the IK baseline is slow in numpy: compare on the first 500 ticks (~8 s of log) only
-    ik = run_log(VARIED, IKPoseEngine(), max_ticks=n)
-    e_onnx = score(varied_run, varied_run.vmc[:n], varied_run.sample_t[:n])
-    e_ik = score(ik)
+def test_onnx_engine_beats_ik_engine(varied_run, varied_ik_run):
+    """Over the whole log, the learned model beats the IK-baseline daemon, which is itself usable."""
+    assert len(varied_ik_run.vmc) == len(varied_run.vmc)
+    e_onnx, e_ik = score(varied_run), score(varied_ik_run)
     print(f"mean joint error: ONNX {e_onnx * 100:.2f} cm, IK {e_ik * 100:.2f} cm")
-    assert e_onnx < e_ik
+    assert e_ik * 100 < IK_BOUND_CM
+    assert e_onnx < 0.85 * e_ik
 
 
 # --------------------------------------------------------------------------- conventions on the wire
@@ -396,7 +393,7 @@ def test_garbage_and_nan_log_runs_to_the_end(tmp_path):
 # same looped log (same code path, the example looped), and SPARSEPOSER_LONG=1 runs all ten minutes.
 # benchmarks/daemon.md has the full 10-minute real-time run (0.00 MB growth).
 LONG = os.environ.get("SPARSEPOSER_LONG", "") not in ("", "0")
-LOG_MINUTES = 10.0 if LONG else float(os.environ.get("SPARSEPOSER_MEMORY_MINUTES", "2.0" if have_onnx_model() else "1.0"))
+LOG_MINUTES = 10.0 if LONG else float(os.environ.get("SPARSEPOSER_MEMORY_MINUTES", "2.0"))
 
 
 def test_ten_minute_log_fast_keeps_memory_flat():

@@ -108,7 +108,10 @@ def test_engine_is_a_pose_engine_on_real_mocap(onnx_model, walk):
     sp, sr, offsets = walk
     eng = OnnxPoseEngine(onnx_model["dir"])
     assert isinstance(eng.window, int) and eng.window == 64
-    _: PoseEngine = eng  # structural: window, set_skeleton, infer
+    assert isinstance(eng, PoseEngine)  # structural: window, set_skeleton, infer
+    from tracker_daemon.ik_engine import IKPoseEngine
+
+    assert isinstance(IKPoseEngine(), PoseEngine) and not isinstance(object(), PoseEngine)
     so = eng._rt.get_session_options()
     assert so.intra_op_num_threads == 1 and so.inter_op_num_threads == 1
     with pytest.raises(RuntimeError, match="set_skeleton"):

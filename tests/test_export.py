@@ -138,8 +138,6 @@ def test_vector_ik_equals_learned_ik():
 
 @pytest.fixture(scope="module")
 def loaded(onnx_model):
-    if onnx_model["checkpoint"] is None:
-        pytest.skip("the committed ONNX model has no checkpoint beside it: no torch reference")
     return prepare(load_checkpoint(onnx_model["checkpoint"]))
 
 
@@ -195,8 +193,6 @@ def test_dynamic_batch_graph(onnx_model, loaded, walk_file):
     import onnxruntime as ort
 
     path = Path(onnx_model["dir"]) / mm.BATCH_FILE
-    if not path.exists():
-        pytest.skip(f"{path} not exported (sparseposer-export --dynamic-batch)")
     meta = read_metadata(path)
     assert meta.batch == "dynamic" and meta.graph == mm.GRAPH_REALTIME
     K = meta.phases

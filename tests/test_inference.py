@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
+import torch  # noqa: E402  (a test dependency)
 
 from model.checkpoint import save_checkpoint  # noqa: E402
 from model.config import ModelConfig  # noqa: E402

@@ -67,7 +67,7 @@ def test_custom_map_for_another_skeleton(walk_file, tmp_path):
     text.write_text(yaml.safe_dump(doc))
     src.names = renamed
     a = retarget(src, JointMap.load(text))
-    src.names = [f"x" for _ in renamed]
+    src.names = ["x" for _ in renamed]
     b = retarget(read_bvh(walk_file), bmap)
     assert np.abs(a.world()[0] - b.world()[0]).max() < 1e-9
 
@@ -121,7 +121,7 @@ def test_sparse_input_sign_convention(walk_file):
 
 
 def test_numpy_and_torch_fk_agree(walk_file):
-    torch = pytest.importorskip("torch")
+    import torch
     from model import torch_kinematics as tk
 
     m = resample(retarget(read_bvh(walk_file), builtin_map()), 60.0)

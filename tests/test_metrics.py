@@ -8,8 +8,8 @@ import pytest
 
 from model import metrics
 from model.evaluate import main as eval_main
-from tracker_daemon.kinematics import fk, quat
-from tracker_daemon.kinematics.skeleton import JOINT_INDEX, N_JOINTS, PARENTS
+from tracker_daemon.kinematics import quat
+from tracker_daemon.kinematics.skeleton import JOINT_INDEX, N_JOINTS
 from tracker_daemon.motion.resample import resample
 from tracker_daemon.motion.retarget import load_canonical
 

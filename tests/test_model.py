@@ -1,7 +1,6 @@
 """Generator and learned IK on a real batch: shapes, losses go down, the spine is untouched."""
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 

@@ -15,7 +15,8 @@ from tracker_daemon.backends.openvr_backend import OpenVRBackend, SteamVRUnavail
 
 
 def test_real_openvr_init_fails_with_one_clear_line(capfd):
-    openvr = pytest.importorskip("openvr")
+    import openvr  # pyopenvr, a runtime dependency: the real module, SteamVR absent
+
     b = OpenVRBackend(openvr_module=openvr)
     with pytest.raises(SteamVRUnavailable) as e:
         b.open()

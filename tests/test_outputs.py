@@ -4,6 +4,7 @@ from __future__ import annotations
 import logging
 import socket
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -33,7 +34,6 @@ from tracker_daemon.outputs.unity import (  # noqa: E402
 from tracker_daemon.outputs.vmc import VMCOutput  # noqa: E402
 from tracker_daemon.outputs.vrchat import TRACKER_JOINTS, VRChatOutput  # noqa: E402
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared/data/bandai-namco"
 M = np.diag([-1.0, 1.0, 1.0])
 F32 = 1e-5  # float32 round trip tolerance for values ~1
 
@@ -288,11 +288,10 @@ def test_vmc_state_reflected_in_ok(rx):
         VMCOutput("127.0.0.1", rx.port, calibration_state="bogus")
 
 
-@pytest.mark.skipif(not DATA.exists(), reason="Bandai Namco data not available")
-def test_vmc_real_mocap_raise_left_hand_round_trip(rx):
+def test_vmc_real_mocap_raise_left_hand_round_trip(rx, data_dir):
     from tracker_daemon.motion.retarget import load_canonical
 
-    m = load_canonical(DATA / "dataset-2/dataset-2_raise-up-left-hand_normal_019.bvh.gz")
+    m = load_canonical(data_dir / "dataset-2/dataset-2_raise-up-left-hand_normal_019.bvh.gz")
     pos, rot = m.world()
     i = int(np.argmax(pos[:, JOINT_INDEX["LeftHand"], 1]))
     frame = BodyFrame(t=i / m.fps, local_rotations=m.rotations[i], root_position=m.root_positions[i],
@@ -446,6 +445,12 @@ def test_unreachable_then_listener_appears_recovers_and_rearms(caplog):
     sender.close()
 
 
+def test_malformed_host_is_a_clear_error():
+    for host in ("a..b", "x" * 64 + ".lan"):
+        with pytest.raises(ValueError, match=r"vrchat: host '.*' is not a valid host name"):
+            VRChatOutput(host, 9000)
+
+
 def test_unresolvable_host_never_raises(caplog):
     with caplog.at_level(logging.WARNING, logger="tracker_daemon.outputs"):
         out = VRChatOutput("no-such-host.invalid", 9000)
@@ -488,12 +493,16 @@ def test_unresolvable_host_is_retried_off_the_loop(caplog):
     with caplog.at_level(_logging.WARNING):
         s = OSCSender("no-such-host.invalid", 9000, name="vrchat", clock=lambda: now[0])
         assert s.send(b"x") is False
+        assert s._retry is None  # the first resolve (at construction) failed; no retry yet
+        assert s.send(b"x") is False and s._retry is None  # within the retry interval: no new resolve
         now[0] = 10.0  # past the retry interval: the next send starts a background resolve
-        t0 = time.perf_counter()
         assert s.send(b"x") is False
-        assert time.perf_counter() - t0 < 0.05
-        assert s._retry is not None
-        s._retry.join(5.0)
+        retry = s._retry
+        assert isinstance(retry, threading.Thread) and retry is not threading.current_thread()
+        assert retry.ident is not None and retry.name == "vrchat-resolve"  # started, off the loop's thread
+        retry.join(30.0)  # .invalid never resolves (RFC 6761): NXDOMAIN, or a resolver timeout
+        assert not retry.is_alive() and s._sock is None
+        assert s.send(b"x") is False and s._retry is retry  # the next retry waits for its interval
     warnings = [r for r in caplog.records if "cannot send to no-such-host.invalid:9000" in r.getMessage()]
     assert len(warnings) == 1 and "does not resolve" in warnings[0].getMessage()
     assert s.stats.send_errors >= 3

@@ -86,11 +86,9 @@ def test_blend():
     np.testing.assert_allclose(mid, quat.IDENTITY, atol=1e-12)
 
 
-@pytest.mark.skipif(not (DEFAULT / "checkpoint.pt").exists(), reason="no shipped checkpoint")
 def test_ensemble_lowers_the_shipped_models_jitter_on_real_mocap():
     """On validation clips, three phases against the paper's plain inference: less jerk, no
     worse positions (the numbers over the whole split are in model/default/report/)."""
-    pytest.importorskip("torch")
     from model import evaluate as ev
     from model import metrics
     from model.inference import Reconstructor

@@ -6,11 +6,12 @@ analytic IK baseline, a fallback and a yardstick).
 """
 from __future__ import annotations
 
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 
+@runtime_checkable
 class PoseEngine(Protocol):
     window: int  # frames of history the engine wants (64 for SparsePoser)
 

@@ -255,7 +255,7 @@ class OpenVRBackend:
 
     def _events(self) -> tuple[list[ButtonEvent], bool]:
         """Drain the event queue. Returns (button events, quit requested)."""
-        ovr, s, ev = self.openvr, self.system, self._event
+        s, ev = self.system, self._event
         quit_types = {int(self._const(n)) for n in ("VREvent_Quit", "VREvent_DriverRequestedQuit") if self._const(n) is not None}
         activated = self._const("VREvent_TrackedDeviceActivated")
         deactivated = self._const("VREvent_TrackedDeviceDeactivated")

@@ -150,6 +150,10 @@ class OSCSender:
         if not isinstance(port, int) or not 0 < port < 65536:
             raise ValueError(f"{name}: OSC port must be an integer in 1..65535, got {port!r}")
         self.host = str(host)
+        try:
+            self.host.encode("idna")  # what getaddrinfo does first; an empty or 64+ character label fails here
+        except UnicodeError as e:
+            raise ValueError(f"{name}: host {self.host!r} is not a valid host name ({e})") from None
         self.port = port
         self.name = name
         self.stats = stats if stats is not None else OutputStats()
