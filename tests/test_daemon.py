@@ -168,6 +168,39 @@ def test_pacer_margin_grows_where_sleeps_overshoot():
     assert p.overruns <= 5
 
 
+def test_pacer_recovers_from_one_late_wake_up():
+    """One sleep that overshot by 20 ms (the game took the core) must not leave the loop yielding
+    a whole core for good: after PROBE_AFTER_S of yielding one real sleep is tried, and fine."""
+    from tracker_daemon.daemon import PROBE_AFTER_S
+
+    c = FakeClock()
+    spike = [True]
+
+    def sleep(s: float) -> None:
+        c.sleep(s)
+        if s > 0 and spike[0]:
+            spike[0] = False
+            c.t += 0.020
+
+    p = Pacer(60.0, clock=c, sleep=sleep)
+    p.start()
+    per_second = []
+    for second in range(12):
+        c.sleeps.clear()
+        for _ in range(60):
+            p.wait()
+            c.t += 0.002
+            p.finish()
+        per_second.append((sum(1 for x in c.sleeps if x > 0), sum(1 for x in c.sleeps if x == 0)))
+    assert p.margin < p.period  # the spike is forgotten
+    assert p.probes == 1
+    stuck = [s for s, (r, _) in enumerate(per_second) if r == 0]
+    assert stuck and len(stuck) <= PROBE_AFTER_S + 1  # it did yield only, but not for longer than that
+    real, yields = per_second[-1]
+    assert real >= 60  # back to a real sleep every tick, yielding only the last 2 ms:
+    assert yields < 0.25 * per_second[stuck[0]][1]  # far fewer yields than while it was stuck
+
+
 def test_pacer_real_clock_never_early():
     """On the real clock and sleep, no tick starts before its absolute deadline, and the slots are
     consecutive while the work is short. (How tightly 60 Hz is held is measured by `bench`.)"""

@@ -20,7 +20,11 @@ caught up in a burst. Waiting sleeps until a margin (2 ms, more where the
 platform's sleeps are seen to overshoot, as with Windows' 15.6 ms default timer)
 before the deadline, then yields (``time.sleep(0)``) until it. On Windows the
 timer resolution is also raised to 1 ms for the loop's lifetime
-(``timeBeginPeriod``), undone at the end.
+(``timeBeginPeriod``), undone at the end. A margin as long as the period means
+yielding all the time (a core's worth of ``sleep(0)``): right for coarse timers,
+wrong after one late wake-up (the game or the compositor took the core). So a
+wait that has only yielded for ``PROBE_AFTER_S`` probes with one real sleep and
+starts the overshoot estimate afresh from what that sleep shows.
 """
 from __future__ import annotations
 
@@ -79,6 +83,9 @@ class _WindowsTimer:
             self._winmm = None
 
 
+PROBE_AFTER_S = 5.0  # only yields this long: try one real sleep again
+
+
 class Pacer:
     """Absolute-deadline scheduling at ``rate_hz`` with a sleep-then-yield wait."""
 
@@ -93,6 +100,9 @@ class Pacer:
         self.k = 0
         self.overruns = 0
         self.missed = 0
+        self.probes = 0  # real sleeps tried after only yielding for PROBE_AFTER_S
+        self._yield_only_waits = 0  # consecutive waits that never slept
+        self._probe_after = max(1, int(round(PROBE_AFTER_S / self.period)))
 
     @property
     def margin(self) -> float:
@@ -108,16 +118,24 @@ class Pacer:
     def wait(self) -> float:
         """Wait for the current tick's deadline; returns the lateness (s, >= 0)."""
         target = self.deadline()
+        slept = False
         while True:
             now = self.clock()
             rem = target - now
             if rem <= 0:
+                self._yield_only_waits = 0 if slept else self._yield_only_waits + 1
                 return -rem
-            if rem > self.margin:
-                want = rem - self.margin
+            probe = not slept and self._yield_only_waits >= self._probe_after and rem > self.base_margin
+            if rem > self.margin or probe:
+                want = rem - (self.base_margin if probe else self.margin)
                 self.sleep(want)
                 over = self.clock() - now - want
-                self.oversleep = max(over, self.oversleep * 0.995) if over > 0 else self.oversleep * 0.995
+                if probe:  # what sleeps overshoot by now, forgetting the old worst case
+                    self.probes += 1
+                    self.oversleep = max(over, 0.0)
+                else:
+                    self.oversleep = max(over, self.oversleep * 0.995) if over > 0 else self.oversleep * 0.995
+                slept = True
             else:
                 self.sleep(0)  # yield the core, keep the precision of the perf counter
 
