@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import sys
 from pathlib import Path
@@ -34,6 +35,29 @@ def default_calibration_path() -> Path:
     return config_dir() / CALIBRATION_NAME
 
 
+def _seconds(minimum: float, strict: bool):
+    """An argparse type: a finite number of seconds, > minimum (strict) or >= minimum."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+        if not math.isfinite(v) or (v <= minimum if strict else v < minimum):
+            raise argparse.ArgumentTypeError(f"must be {'>' if strict else '>='} {minimum:g} seconds, found {text}")
+        return v
+    return parse
+
+
+def _metres(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a length in metres: {text!r}") from None
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive length in metres, found {text}")
+    return v
+
+
 def add_calibrate_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "calibrate",
@@ -48,22 +72,22 @@ def add_calibrate_parser(subparsers: argparse._SubParsersAction) -> argparse.Arg
     p.add_argument("--log", metavar="LOG", default=None, help="calibrate on a recorded pose log instead of live SteamVR")
     p.add_argument("--out", metavar="FILE", default=None,
                    help=f"calibration file to write (default: {default_calibration_path()})")
-    p.add_argument("--countdown", type=float, default=None, metavar="N",
+    p.add_argument("--countdown", type=_seconds(0.0, strict=False), default=None, metavar="N",
                    help="calibrate N seconds after start instead of waiting for a trigger press")
-    p.add_argument("--height", type=float, default=None, metavar="M",
+    p.add_argument("--height", type=_metres, default=None, metavar="M",
                    help="your height in metres (overrides the one measured from the headset)")
-    p.add_argument("--arm-span", type=float, default=None, metavar="M",
+    p.add_argument("--arm-span", type=_metres, default=None, metavar="M",
                    help="your arm span, fingertip to fingertip, in metres (overrides the measured one)")
     p.add_argument("--roles", default=None, metavar="SERIAL=ROLE,...",
                    help="assign roles by device serial: Head, LeftHand, RightHand, Hips, LeftFoot, RightFoot")
     p.add_argument("--force", action="store_true",
                    help="accept a pose that fails the T-pose or stillness checks (warnings instead of errors)")
-    p.add_argument("--window", type=float, default=0.5, metavar="S", help="seconds averaged (default 0.5)")
-    p.add_argument("--pivot", type=float, default=2.5, metavar="S",
+    p.add_argument("--window", type=_seconds(0.0, strict=True), default=0.5, metavar="S", help="seconds averaged (default 0.5)")
+    p.add_argument("--pivot", type=_seconds(0.0, strict=False), default=2.5, metavar="S",
                    help="seconds of the pivot step after the T-pose (default 2.5)")
     p.add_argument("--no-pivot", action="store_true",
                    help="skip the pivot step: typical headset and controller mounts are assumed (less accurate)")
-    p.add_argument("--timeout", type=float, default=None, metavar="S",
+    p.add_argument("--timeout", type=_seconds(0.0, strict=True), default=None, metavar="S",
                    help="give up when no trigger comes within S seconds")
     return p
 
@@ -110,7 +134,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
         height=args.height,
         arm_span=args.arm_span,
         force=args.force,
-        pivot_s=0.0 if getattr(args, "no_pivot", False) else max(0.0, getattr(args, "pivot", 2.5)),
+        pivot_s=0.0 if getattr(args, "no_pivot", False) else getattr(args, "pivot", 2.5),
     )
     try:
         res = CalibrationSession(backend, cfg, report=say).run()

@@ -12,6 +12,7 @@ the same in fast mode as in real time.
 from __future__ import annotations
 
 import logging
+import math
 import sys
 import threading
 import time
@@ -50,6 +51,22 @@ class SessionConfig:
     # The pivot step (calibration/pivot.py): right after the still stretch, this long of nodding
     # and shaking the head and rolling the wrists, arms still out. 0 skips it.
     pivot_s: float = 2.5
+
+    def __post_init__(self) -> None:
+        def finite(name: str, lo: float, strict: bool, optional: bool = False) -> None:
+            v = getattr(self, name)
+            if v is None and optional:
+                return
+            ok = isinstance(v, (int, float)) and math.isfinite(v) and (v > lo if strict else v >= lo)
+            if not ok:
+                raise ValueError(f"SessionConfig.{name}: must be a number {'>' if strict else '>='} {lo:g}, found {v!r}")
+
+        finite("window_s", 0.0, True)  # a zero window never ends the search for a still stretch
+        finite("max_wait_s", 0.0, True)
+        finite("pivot_s", 0.0, False)
+        finite("poll_interval_s", 0.0, False)
+        finite("countdown", 0.0, False, optional=True)
+        finite("timeout_s", 0.0, True, optional=True)
 
 
 class _EnterKey:

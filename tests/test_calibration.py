@@ -430,3 +430,21 @@ def test_cli_overwrites_only_on_success(synth_logs, frames0, tmp_path, capsys):
     assert not list(tmp_path.glob(".cal.yaml.*"))
     assert _cli("--log", str(tmp_path / "nope.jsonl"), "--out", str(out)) == 1
     assert config_dir().name == "sparseposer"
+
+
+def test_cli_rejects_bad_numbers_in_one_line(synth_logs, tmp_path, capsys):
+    """A negative or NaN window once made the still-stretch search loop for ever."""
+    out = tmp_path / "cal.yaml"
+    cases = [("--window", "-1", "must be > 0 seconds"), ("--window", "nan", "must be > 0 seconds"),
+             ("--timeout", "0", "must be > 0 seconds"), ("--pivot", "-2", "must be >= 0 seconds"),
+             ("--countdown", "soon", "not a number of seconds"), ("--height", "nan", "must be a positive length in metres")]
+    for flag, value, msg in cases:
+        with pytest.raises(SystemExit) as e:
+            _cli("--log", str(synth_logs[0][0]), "--out", str(out), flag, value)
+        assert e.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert f"argument {flag}: {msg}" in err, err
+    assert not out.exists()
+    with pytest.raises(ValueError, match="SessionConfig.window_s"):
+        SessionConfig(window_s=0.0)
+

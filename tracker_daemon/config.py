@@ -8,7 +8,9 @@ key (``config.yaml: outputs[1].port: must be an integer, found 'abc'``).
 """
 from __future__ import annotations
 
+import dataclasses
 import inspect
+import math
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -92,12 +94,12 @@ class DaemonConfig:
             raise ConfigError(f"{w}rate_hz: must be between 1 and 1000, found {self.rate_hz!r}")
         if self.threads < 1:
             raise ConfigError(f"{w}threads: must be at least 1, found {self.threads!r}")
-        if self.hold_s < 0:
-            raise ConfigError(f"{w}hold_s: must be >= 0, found {self.hold_s!r}")
+        if not (math.isfinite(self.hold_s) and self.hold_s >= 0):
+            raise ConfigError(f"{w}hold_s: must be a number >= 0, found {self.hold_s!r}")
         if self.resume_blend_frames < 0:
             raise ConfigError(f"{w}resume_blend_frames: must be >= 0, found {self.resume_blend_frames!r}")
-        if self.duration_s is not None and self.duration_s <= 0:
-            raise ConfigError(f"{w}duration_s: must be positive, found {self.duration_s!r}")
+        if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ConfigError(f"{w}duration_s: must be a positive number of seconds, found {self.duration_s!r}")
         if self.backend == "replay" and not self.log:
             raise ConfigError(f"{w}log: the replay backend needs a pose log (log: FILE or --log FILE)")
         for i, o in enumerate(self.outputs):
@@ -286,14 +288,14 @@ def load_config(path: str | Path | None) -> DaemonConfig:
 
 
 def apply_overrides(cfg: DaemonConfig, **overrides: Any) -> DaemonConfig:
-    """Command-line values (None = not given) over the file's; validated again."""
+    """Command-line values (None = not given) over the file's, validated again: a new config
+    (``cfg`` itself is left as it was, also when the result is refused)."""
     names = {f.name for f in fields(DaemonConfig)}
-    for k, v in overrides.items():
+    for k in overrides:
         if k not in names:
             raise ConfigError(f"command line: {k}: unknown setting")
-        if v is not None:
-            setattr(cfg, k, v)
-    return cfg.validate("command line" if not cfg.source else f"{cfg.source} + command line")
+    out = dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
+    return out.validate("command line" if not cfg.source else f"{cfg.source} + command line")
 
 
 def example_config_text() -> str:
