@@ -29,14 +29,14 @@ text is one line naming the file and the field.
 from __future__ import annotations
 
 import datetime
-import os
-import tempfile
+import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import yaml
 
+from tracker_daemon.atomic_file import write_atomic
 from tracker_daemon.kinematics.skeleton import JOINT_NAMES, PARENTS, Skeleton
 
 FORMAT = "sparseposer-calibration"
@@ -93,24 +93,18 @@ def to_dict(cal: Any) -> dict[str, Any]:
 
 def write_calibration(cal: Any, path: str | Path) -> Path:
     """Write atomically: the old file (if any) stays untouched until the new one is complete."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     text = "# SparsePoser Walk-In-Avatar calibration (sparseposer-daemon calibrate)\n"
     text += yaml.safe_dump(to_dict(cal), sort_keys=False, default_flow_style=None, width=120)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    return write_atomic(path, text)
+
+
+def _is_finite_number(x: Any) -> bool:
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        return False
     try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    return path
+        return math.isfinite(float(x))
+    except OverflowError:  # an integer beyond any float
+        return False
 
 
 def _numbers(path: Path, field: str, v: Any, n: int) -> np.ndarray:
@@ -118,7 +112,7 @@ def _numbers(path: Path, field: str, v: Any, n: int) -> np.ndarray:
         raise CalibrationFileError(path, field, f"must be a list of {n} numbers, found {v!r}")
     out = []
     for x in v:
-        if isinstance(x, bool) or not isinstance(x, (int, float)) or not np.isfinite(x):
+        if not _is_finite_number(x):
             raise CalibrationFileError(path, field, f"must be a list of {n} finite numbers, found {v!r}")
         out.append(float(x))
     return np.array(out)
@@ -144,6 +138,8 @@ def load_calibration(path: str | Path):
         ) from None
     except OSError as e:
         raise CalibrationFileError(path, None, f"cannot read ({e.strerror or e})") from None
+    except UnicodeDecodeError as e:
+        raise CalibrationFileError(path, None, f"not UTF-8 text (byte {e.start}): not a calibration file") from None
     try:
         doc = yaml.safe_load(text)
     except yaml.YAMLError as e:
@@ -180,7 +176,7 @@ def load_calibration(path: str | Path):
     dims_doc = _table(path, "dimensions", doc.get("dimensions", {}))
     dims: dict[str, float] = {}
     for k, x in dims_doc.items():
-        if isinstance(x, bool) or not isinstance(x, (int, float)) or not np.isfinite(x):
+        if not _is_finite_number(x):
             raise CalibrationFileError(path, f"dimensions.{k}", f"must be a number, found {x!r}")
         dims[str(k)] = float(x)
     pl = _table(path, "placement", doc.get("placement", {"root": [0, 0, 0], "yaw_deg": 0}))

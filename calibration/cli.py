@@ -98,6 +98,12 @@ def run_calibrate(args: argparse.Namespace) -> int:
     def say(line: str) -> None:
         print(line, flush=True)
 
+    from tracker_daemon.atomic_file import check_output_path
+
+    problem = check_output_path(out, "--out")
+    if problem:  # said before the user stands in a T-pose, not after
+        print(f"calibrate: error: {problem}", file=sys.stderr)
+        return 1
     try:
         overrides = parse_roles(getattr(args, "roles", None))
     except CalibrationError as e:

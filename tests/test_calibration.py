@@ -380,6 +380,8 @@ def test_bad_calibration_files(synth_logs, tmp_path):
     cases.append((d, r"devices\.Head\.rotation: must be a list of 4 numbers"))
     d = copy.deepcopy(doc); d["format"] = "something-else"
     cases.append((d, r"format: not a calibration file"))
+    d = copy.deepcopy(doc); d["devices"]["Hips"]["translation"] = [10 ** 400, 0, 0]
+    cases.append((d, r"devices\.Hips\.translation: must be a list of 3 finite numbers"))
     d = copy.deepcopy(doc); d["devices"]["RightHand"]["pivot"] = "yes"
     cases.append((d, r"devices\.RightHand\.pivot: must be a mapping, found str"))
     for i, (d, msg) in enumerate(cases):
@@ -387,6 +389,9 @@ def test_bad_calibration_files(synth_logs, tmp_path):
         with pytest.raises(CalibrationFileError, match=msg) as e:
             load_calibration(p)
         assert str(p) in str(e.value) and "\n" not in str(e.value)
+    (tmp_path / "utf16.yaml").write_bytes(good.read_text().encode("utf-16"))  # PowerShell 5's `>`
+    with pytest.raises(CalibrationFileError, match=r"utf16.yaml: not UTF-8 text"):
+        load_calibration(tmp_path / "utf16.yaml")
     (tmp_path / "broken.yaml").write_text("format: [unclosed\n")
     with pytest.raises(CalibrationFileError, match="broken.yaml: line 2: not valid YAML"):
         load_calibration(tmp_path / "broken.yaml")

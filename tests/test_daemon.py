@@ -338,6 +338,12 @@ def test_config_unknown_key_and_wrong_type_name_file_and_key(tmp_path):
     f.write_text("quiet: 1\n")
     with pytest.raises(ConfigError, match="quiet: must be true or false"):
         load_config(f)
+    f.write_text("hold_s: 1" + "0" * 400 + "\n")
+    with pytest.raises(ConfigError, match=r"cfg.yaml: hold_s: .* is out of range"):
+        load_config(f)
+    f.write_bytes("rate_hz: 60\n".encode("utf-16"))
+    with pytest.raises(ConfigError, match=r"cfg.yaml: not UTF-8 text .*save it as UTF-8"):
+        load_config(f)
     f.write_text("rate_hz: [\n")
     with pytest.raises(ConfigError, match=r"cfg.yaml: line \d+"):
         load_config(f)
@@ -526,6 +532,36 @@ def test_run_bad_config_is_one_line(tmp_path):
     r = _cli("run", "--config", str(f), "--engine", "ik")
     assert r.returncode == 1
     assert r.stderr.strip().count("\n") == 0 and "c.yaml: ouputs: unknown key" in r.stderr
+
+
+def test_unwritable_outputs_are_refused_before_the_run(tmp_path):
+    """A folder or a file in the way of --stats-json / --bvh-out / bench --json / record --out: one line,
+    at once (not after the session), nothing left behind."""
+    from calibration.calibfile import write_calibration
+
+    b, cal = _calibrated_walk()
+    b.close()
+    calf = write_calibration(cal, tmp_path / "cal.yaml")
+    folder = tmp_path / "a folder"
+    folder.mkdir()
+    run = ["run", "--log", str(WALK), "--calibration", str(calf), "--engine", "ik", "--output", "none", "--quiet"]
+    cases = [
+        (run + ["--stats-json", str(folder)], "stats_json (--stats-json) " + str(folder) + ": is a folder, not a file"),
+        (run + ["--bvh-out", str(calf / "x.bvh")], f"{calf} is a file, not a folder"),
+        (["bench", "--log", str(WALK), "--engine", "ik", "--json", str(folder)], "--json " + str(folder) + ": is a folder"),
+        (["bench", "--log", str(WALK), "--json", str(tmp_path / "b.json"), "--rate", "30"],
+         "rate_hz 30 differs from the model's frame rate 60 Hz"),
+        (["bench", "--log", str(WALK), "--engine", "ik", "--json", str(tmp_path / "b.json"), "--threads", "0"],
+         "threads: must be at least 1"),
+        (["record", "--log", str(WALK), "--out", str(folder)], "record: error: --out " + str(folder) + ": is a folder"),
+    ]
+    for argv, msg in cases:
+        r = _cli(*argv)
+        err = r.stderr.strip().splitlines()
+        assert r.returncode == 1 and len(err) == 1 and msg in err[0], (argv, r.stderr)
+        assert "frames" not in r.stdout  # refused before any tick ran
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a folder", "cal.yaml"]
+    assert list(folder.iterdir()) == []
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="SIGTERM to a child is POSIX-only (the daemon handles it)")

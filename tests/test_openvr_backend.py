@@ -34,9 +34,9 @@ def test_record_command_without_steamvr_prints_one_line(tmp_path, capsys):
     ap = argparse.ArgumentParser()
     add_record_parser(ap.add_subparsers())
     args = ap.parse_args(["record", "--out", str(tmp_path / "s.jsonl.gz"), "--duration", "1"])
-    assert args.func(args) == 2
-    out = capsys.readouterr().out.strip()
-    assert len(out.splitlines()) == 1 and out.startswith("SteamVR is not running")
+    assert args.func(args) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("sparseposer-daemon record: error: SteamVR is not running")
     assert not (tmp_path / "s.jsonl.gz").exists()
 
 

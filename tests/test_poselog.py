@@ -126,6 +126,16 @@ def test_nan_timestamp_is_malformed(tmp_path):
     assert len(read_poselog(p, on_error="skip").frames) == 1
 
 
+def test_integer_beyond_any_float_is_malformed_not_a_crash(tmp_path):
+    huge = "1" + "0" * 400  # valid JSON, no float holds it
+    p = _write_text(tmp_path / "big.jsonl", [_line(0.0), _line(huge), _line(0.033, matrix=f"[[{huge},0,0,0],[0,1,0,1.6],[0,0,1,0]]")])
+    with pytest.raises(PoseLogError, match="out of range") as e:
+        read_poselog(p)
+    assert e.value.line == 3 and "\n" not in str(e.value) and "big.jsonl" in str(e.value)
+    log = read_poselog(p, on_error="skip")
+    assert len(log.frames) == 1 and log.skipped == 2
+
+
 @pytest.mark.parametrize("first, words", [
     ('{"t":0,"devices":[]}', "header"),
     ('{"format":"sparseposer-poselog","version":2}', "version 2 is not supported"),

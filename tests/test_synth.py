@@ -147,6 +147,12 @@ def test_serials_stable_per_seed_and_ground_truth_round_trip(made, tmp_path):
     np.testing.assert_allclose(loaded.positions, gt.positions, atol=1e-5)
     np.testing.assert_array_equal(loaded.losses, gt.losses)
     assert load_ground_truth(out).motion_start == gt.motion_start  # the log's path works too
+    damaged = bytearray(ground_truth_path(out).read_bytes())
+    damaged[len(damaged) // 2] ^= 0xFF
+    bad = tmp_path / "damaged.gt.npz"
+    bad.write_bytes(bytes(damaged))
+    with pytest.raises(SynthError, match=r"damaged.gt.npz: (damaged|cannot read) ground truth"):
+        load_ground_truth(bad)
     assert loaded.positions.shape == (gt.n_frames, 21, 3) and loaded.rotations.shape == (gt.n_frames, 21, 4)
 
 

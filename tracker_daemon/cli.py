@@ -54,15 +54,23 @@ def main(argv: list[str] | None = None) -> int:
         return int(getattr(mod, f"run_{args.command}")(args) or 0)
     except KeyboardInterrupt:
         return 130
-    except (UserError, FileNotFoundError, ValueError) as e:
-        # Bad input of the user's: one clear line, no traceback (-vv shows it).
+    except (UserError, OSError, ValueError) as e:
+        # Bad input of the user's, or a file that cannot be read or written: one clear line,
+        # no traceback (-vv shows it).
         if args.verbose >= 2:
             raise
         listener.stop()
-        print(f"sparseposer-daemon {args.command}: error: {e}", file=sys.stderr)
+        print(f"sparseposer-daemon {args.command}: error: {_one_line(e)}", file=sys.stderr)
         return 1
     finally:
         listener.stop()
+
+
+def _one_line(e: BaseException) -> str:
+    if isinstance(e, OSError) and e.filename and e.strerror:  # "IsADirectoryError: [Errno 21] ..." reads badly
+        where = f"{e.filename} -> {e.filename2}" if e.filename2 else str(e.filename)
+        return f"{where}: {e.strerror}"
+    return " ".join(str(e).split("\n"))
 
 
 class _LogWriter:
@@ -87,4 +95,8 @@ class _LogWriter:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Through the package's module, not this __main__ copy: the subcommands raise
+    # tracker_daemon.cli.UserError, which must be the class main() catches.
+    from tracker_daemon.cli import main as _main
+
+    sys.exit(_main())

@@ -259,7 +259,10 @@ def config_from_dict(doc: Any, source: str = "<config>", base: Path | None = Non
         elif not _type_ok(v, types):
             raise ConfigError(f"{source}: {key}: must be {_expect(types)}, found {v!r}")
         if v is not None and float in types:
-            v = float(v)
+            try:
+                v = float(v)
+            except OverflowError:  # an integer beyond any float
+                raise ConfigError(f"{source}: {key}: {str(v)[:12]}... ({len(str(v))} digits) is out of range") from None
         if is_path and v is not None and base is not None and not Path(v).is_absolute():
             v = str(base / v)
         setattr(cfg, key, v)
@@ -277,6 +280,8 @@ def load_config(path: str | Path | None) -> DaemonConfig:
         raise ConfigError(f"{path}: no such configuration file (see examples/config.yaml)") from None
     except OSError as e:
         raise ConfigError(f"{path}: cannot read ({e.strerror or e})") from None
+    except UnicodeDecodeError as e:  # PowerShell 5's `>` writes UTF-16
+        raise ConfigError(f"{path}: not UTF-8 text (byte {e.start}): save it as UTF-8") from None
     try:
         doc = yaml.safe_load(text)
     except yaml.YAMLError as e:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import platform
 import signal
@@ -35,6 +36,7 @@ from tracker_daemon.config import (
     load_config,
     parse_output_spec,
 )
+from tracker_daemon.atomic_file import check_output_path
 from tracker_daemon.status import StatusLine, format_summary, rss_bytes, write_json_atomic
 
 log = logging.getLogger(__name__)
@@ -220,7 +222,11 @@ def _finish(daemon, cfg: DaemonConfig, recorder, extra: dict | None = None, quie
     if extra:
         summary.update(extra)
     if recorder is not None and cfg.bvh_out:
-        p = recorder.write(cfg.bvh_out, cfg.rate_hz)
+        try:
+            p = recorder.write(cfg.bvh_out, cfg.rate_hz)
+        except OSError as e:  # the statistics still get written and printed
+            log.error("cannot write %s (%s)", cfg.bvh_out, e.strerror or e)
+            p = None
         if p is not None:
             summary["bvh_out"] = str(p)
             summary["bvh_frames"] = len(recorder)
@@ -306,6 +312,10 @@ def _config_from_args(args: argparse.Namespace, **forced: Any) -> DaemonConfig:
             if o.kind == "vrchat":
                 o.options["trackers"] = args.trackers
         cfg.validate("--trackers")
+    for value, what in ((cfg.stats_json, "stats_json (--stats-json)"), (cfg.bvh_out, "bvh_out (--bvh-out)")):
+        problem = check_output_path(value, what) if value else None
+        if problem:  # found now, not after the session
+            raise _user_error(problem)
     return cfg
 
 
@@ -328,11 +338,7 @@ def build_daemon(cfg: DaemonConfig, calibration, backend=None, status: StatusLin
 
     backend = backend if backend is not None else make_backend(cfg)
     engine = engine if engine is not None else make_engine(cfg.engine, cfg.model, cfg.threads)
-    model_fps = getattr(getattr(engine, "metadata", None), "fps", None)
-    if model_fps is not None and abs(float(model_fps) - float(cfg.rate_hz)) > 1e-6:
-        # The window would hold frames at another rate than the model was trained on.
-        raise _user_error(f"rate_hz {cfg.rate_hz:g} differs from the model's frame rate {float(model_fps):g} Hz: "
-                          f"run at --rate {float(model_fps):g}")
+    _check_rate_matches_model(engine, cfg.rate_hz)
     outputs = make_outputs(cfg)
     recorder = BVHRecorder() if cfg.bvh_out else None
     paced = cfg.backend != "replay" or cfg.realtime
@@ -410,8 +416,8 @@ def run_demo(args: argparse.Namespace) -> int:
 
         if ground_truth_path(log_path).exists():
             score = GroundTruthScore(load_ground_truth(log_path))
-    except (ImportError, ValueError) as e:
-        log.info("no ground truth for %s (%s)", log_path, e)
+    except (ImportError, ValueError) as e:  # the demo runs on without a score
+        log.warning("not scoring against the ground truth: %s", e)
     on_tick = (lambda r: score.add(r.sample.t, r.frame.world_positions) if r.frame is not None else None) \
         if score is not None else None
     status = StatusLine(quiet=cfg.quiet)
@@ -459,6 +465,14 @@ def add_bench_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
     return p
 
 
+def _check_rate_matches_model(engine, rate_hz: float) -> None:
+    model_fps = getattr(getattr(engine, "metadata", None), "fps", None)
+    if model_fps is not None and abs(float(model_fps) - float(rate_hz)) > 1e-6:
+        # The window would hold frames at another rate than the model was trained on.
+        raise _user_error(f"rate_hz {rate_hz:g} differs from the model's frame rate {float(model_fps):g} Hz: "
+                          f"run at --rate {float(model_fps):g}")
+
+
 def _udp_sink() -> socket.socket:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))
@@ -472,7 +486,16 @@ def run_bench(args: argparse.Namespace) -> int:
     log_path = Path(args.log) if args.log else example_log()
     if not log_path.exists():
         raise _user_error(f"{log_path}: no such pose log")
+    # The same checks as `run`'s, on the flags bench shares with it.
+    DaemonConfig(backend="replay", log=str(log_path), engine=args.engine, rate_hz=args.rate, threads=args.threads,
+                 duration_s=args.duration).validate("bench")
+    if args.warmup is not None and not (math.isfinite(args.warmup) and args.warmup >= 0):
+        raise _user_error(f"bench: --warmup must be a number of seconds >= 0, found {args.warmup:g}")
+    problem = check_output_path(args.json, "--json")
+    if problem:
+        raise _user_error(problem)
     engine = make_engine(args.engine, args.model, args.threads)
+    _check_rate_matches_model(engine, args.rate)
     loop = bool(args.realtime or args.duration)
     backend = ReplayBackend(log_path, realtime=bool(args.realtime), loop=loop, on_error="skip")
     backend.open()

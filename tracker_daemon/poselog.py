@@ -107,7 +107,10 @@ class _LineError(Exception):
 def _finite(x: Any, what: str) -> float:
     if isinstance(x, bool) or not isinstance(x, (int, float)):
         raise _LineError(f"{what} must be a number, found {x!r}")
-    return float(x)
+    try:
+        return float(x)
+    except OverflowError:  # an integer beyond any float (JSON allows them)
+        raise _LineError(f"{what} is out of range ({str(x)[:12]}... has {len(str(x))} digits)") from None
 
 
 def parse_header(obj: Any) -> dict[str, Any]:

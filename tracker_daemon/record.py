@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -83,10 +85,21 @@ def add_record_parser(subparsers: argparse._SubParsersAction) -> argparse.Argume
     return p
 
 
+def _fail(msg: str) -> int:
+    print(f"sparseposer-daemon record: error: {msg}", file=sys.stderr)
+    return 1
+
+
 def run_record(args: argparse.Namespace) -> int:
-    if args.rate <= 0:
-        print("record: --rate must be positive")
-        return 2
+    from tracker_daemon.atomic_file import check_output_path
+
+    if not (math.isfinite(args.rate) and args.rate > 0):
+        return _fail(f"--rate must be a positive number, found {args.rate:g}")
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        return _fail(f"--duration must be a positive number of seconds, found {args.duration:g}")
+    problem = check_output_path(args.out, "--out")
+    if problem:
+        return _fail(problem)
     try:
         if getattr(args, "log", None):
             from tracker_daemon.backends.replay import ReplayBackend
@@ -100,19 +113,16 @@ def run_record(args: argparse.Namespace) -> int:
             backend.open()
             realtime, source = True, "openvr"
     except (SteamVRUnavailable, PoseLogError, ValueError) as e:
-        print(str(e))
-        return 2
+        return _fail(str(e))
     if realtime:
         print(f"recording to {args.out} at {args.rate:g} Hz; Ctrl-C to stop", flush=True)
     try:
         summary = record(backend, args.out, rate_hz=args.rate, duration_s=args.duration, realtime=realtime,
                          decimals=args.decimals, source=source)
     except PoseLogError as e:
-        print(str(e))
-        return 2
+        return _fail(str(e))
     except OSError as e:
-        print(f"record: cannot write {args.out} ({e.strerror or e})")
-        return 2
+        return _fail(f"cannot write {args.out} ({e.strerror or e})")
     finally:
         backend.close()
     print(f"wrote {summary['out']}: {summary['frames']} frames, {summary['seconds']:.1f} s, "

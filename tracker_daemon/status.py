@@ -27,6 +27,8 @@ from typing import IO, Any
 
 import numpy as np
 
+from tracker_daemon.atomic_file import write_atomic
+
 _BIN_MS = 0.01
 _N_BINS = 10000  # 0 .. 100 ms; beyond goes to the last bin (the max is exact)
 
@@ -219,12 +221,7 @@ class TickStats:
 
 
 def write_json_atomic(path: str | Path, obj: Any) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n", encoding="utf-8")
-    tmp.replace(path)
-    return path
+    return write_atomic(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
 
 
 def format_status(stats: TickStats, devices: dict[str, str]) -> str:

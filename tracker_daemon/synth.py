@@ -19,6 +19,8 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -168,29 +170,39 @@ def load_ground_truth(path: str | Path) -> GroundTruth:
         path = ground_truth_path(path)
     try:
         z = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as e:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
         raise SynthError(f"{path}: cannot read ground truth ({e})") from None
-    with z:
-        v = int(z["gt_version"]) if "gt_version" in z else 0
-        if v != GT_VERSION:
-            raise SynthError(f"{path}: ground-truth version {v} is not supported (this reader reads {GT_VERSION})")
-        kw = {}
-        for name in GroundTruth.__dataclass_fields__:
-            if name == "path":
-                continue
-            if name not in z:
-                raise SynthError(f"{path}: ground truth has no field {name!r}")
-            a = z[name]
-            if name in _STR_FIELDS:
-                kw[name] = tuple(str(s) for s in a)
-            elif name in _SCALAR_FLOAT:
-                kw[name] = float(a)
-            elif name in _SCALAR_INT:
-                kw[name] = int(a)
-            elif name in ("positions", "rotations", "local_rotations"):
-                kw[name] = a.astype(np.float64)
-            else:
-                kw[name] = a
+    try:
+        return _ground_truth_from(z, path)
+    except SynthError:
+        raise
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:  # a damaged member
+        raise SynthError(f"{path}: damaged ground truth ({type(e).__name__}: {e})") from None
+    finally:
+        z.close()
+
+
+def _ground_truth_from(z, path: Path) -> GroundTruth:
+    v = int(z["gt_version"]) if "gt_version" in z else 0
+    if v != GT_VERSION:
+        raise SynthError(f"{path}: ground-truth version {v} is not supported (this reader reads {GT_VERSION})")
+    kw = {}
+    for name in GroundTruth.__dataclass_fields__:
+        if name == "path":
+            continue
+        if name not in z:
+            raise SynthError(f"{path}: ground truth has no field {name!r}")
+        a = z[name]
+        if name in _STR_FIELDS:
+            kw[name] = tuple(str(s) for s in a)
+        elif name in _SCALAR_FLOAT:
+            kw[name] = float(a)
+        elif name in _SCALAR_INT:
+            kw[name] = int(a)
+        elif name in ("positions", "rotations", "local_rotations"):
+            kw[name] = a.astype(np.float64)
+        else:
+            kw[name] = a
     return GroundTruth(path=str(path), **kw)
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tracker_daemon.atomic_file import write_atomic
 from tracker_daemon.kinematics import quat
 
 log = logging.getLogger(__name__)
@@ -317,11 +318,4 @@ def write_bvh(
                 vals.extend(root_positions[t])
             vals.extend(eul[t, j])
         out.write(" ".join(f"{v:.6f}" for v in vals) + "\n")
-    tmp = path.with_name(path.name + ".tmp")
-    data = out.getvalue().encode()
-    if path.suffix == ".gz":
-        with gzip.open(tmp, "wb") as f:
-            f.write(data)
-    else:
-        tmp.write_bytes(data)
-    tmp.replace(path)
+    write_atomic(path, out.getvalue(), gzip_level=6 if path.suffix == ".gz" else None)
