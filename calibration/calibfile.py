@@ -38,6 +38,7 @@ import yaml
 
 from tracker_daemon.atomic_file import write_atomic
 from tracker_daemon.kinematics.skeleton import JOINT_NAMES, PARENTS, Skeleton
+from tracker_daemon.yaml_loader import DuplicateKeyError, load_yaml
 
 FORMAT = "sparseposer-calibration"
 VERSION = 1
@@ -141,11 +142,12 @@ def load_calibration(path: str | Path):
     except UnicodeDecodeError as e:
         raise CalibrationFileError(path, None, f"not UTF-8 text (byte {e.start}): not a calibration file") from None
     try:
-        doc = yaml.safe_load(text)
+        doc = load_yaml(text)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f"line {mark.line + 1}" if mark is not None else None
-        raise CalibrationFileError(path, where, "not valid YAML") from None
+        what = e.problem if isinstance(e, DuplicateKeyError) else "not valid YAML"
+        raise CalibrationFileError(path, where, what) from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise CalibrationFileError(path, "format", f"not a calibration file (expected format: {FORMAT})")
     v = doc.get("version")

@@ -389,6 +389,9 @@ def test_bad_calibration_files(synth_logs, tmp_path):
         with pytest.raises(CalibrationFileError, match=msg) as e:
             load_calibration(p)
         assert str(p) in str(e.value) and "\n" not in str(e.value)
+    (tmp_path / "twice.yaml").write_text(good.read_text() + "version: 1\n")
+    with pytest.raises(CalibrationFileError, match=r"twice.yaml: line \d+: 'version' is given twice"):
+        load_calibration(tmp_path / "twice.yaml")
     (tmp_path / "utf16.yaml").write_bytes(good.read_text().encode("utf-16"))  # PowerShell 5's `>`
     with pytest.raises(CalibrationFileError, match=r"utf16.yaml: not UTF-8 text"):
         load_calibration(tmp_path / "utf16.yaml")

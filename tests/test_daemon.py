@@ -338,6 +338,9 @@ def test_config_unknown_key_and_wrong_type_name_file_and_key(tmp_path):
     f.write_text("quiet: 1\n")
     with pytest.raises(ConfigError, match="quiet: must be true or false"):
         load_config(f)
+    f.write_text("rate_hz: 60\nquiet: true\nrate_hz: 90\n")  # the second would silently win in plain YAML
+    with pytest.raises(ConfigError, match=r"cfg.yaml: line 3: 'rate_hz' is given twice \(first on line 1\)"):
+        load_config(f)
     f.write_text("hold_s: 1" + "0" * 400 + "\n")
     with pytest.raises(ConfigError, match=r"cfg.yaml: hold_s: .* is out of range"):
         load_config(f)
@@ -347,6 +350,30 @@ def test_config_unknown_key_and_wrong_type_name_file_and_key(tmp_path):
     f.write_text("rate_hz: [\n")
     with pytest.raises(ConfigError, match=r"cfg.yaml: line \d+"):
         load_config(f)
+
+
+def test_output_spec_takes_bracketed_ipv6_and_reaches_it():
+    import socket as _socket
+
+    from tracker_daemon.config import parse_output_spec
+    from tracker_daemon.outputs import make_output
+
+    o = parse_output_spec("vmc:[::1]:39540")
+    assert (o.kind, o.host, o.port) == ("vmc", "::1", 39540)
+    assert parse_output_spec("vrchat:[fe80::1]").host == "fe80::1"
+    with pytest.raises(ConfigError, match=r"expected KIND:\[IPv6\]:PORT"):
+        parse_output_spec("vmc:[::1")
+    try:
+        rx = _socket.socket(_socket.AF_INET6, _socket.SOCK_DGRAM)
+        rx.bind(("::1", 0))
+    except OSError:
+        pytest.skip("no IPv6 loopback on this machine")
+    with rx:
+        rx.settimeout(5.0)
+        o = parse_output_spec(f"vrchat:[::1]:{rx.getsockname()[1]}")
+        out = make_output(o.kind, o.host, o.port)
+        assert out.sender.send(b"/x\0\0,\0\0\0") and rx.recv(64) == b"/x\0\0,\0\0\0"
+        out.close()
 
 
 def test_config_paths_relative_to_the_file_and_cli_overrides(tmp_path):

@@ -45,6 +45,14 @@ def test_joint_map_errors(tmp_path):
     bad.write_text("joints:\n  Hips: {source: Hips, axes: '+Y +Y +Z'}\n")
     with pytest.raises(JointMapError, match="joints missing from the map"):
         JointMap.load(bad)
+    bad.write_text("joints:\n  Hips: {source: Hips}\n  Spine: {source: Spine}\n  Hips: {source: Root}\n")
+    with pytest.raises(JointMapError, match=r"map.yaml: line 4: 'Hips' is given twice \(first on line 2\)") as e:
+        JointMap.load(bad)
+    assert "\n" not in str(e.value)
+    bad.write_text("joints: [unclosed\n")
+    with pytest.raises(JointMapError, match=r"map.yaml: line \d+:") as e:
+        JointMap.load(bad)
+    assert "\n" not in str(e.value)
     doc = {"joints": {n: {"source": n} for n in JOINT_NAMES}}
     doc["joints"]["Hips"]["axes"] = "+X +X +Z"
     with pytest.raises(JointMapError, match="joint Hips: axes"):

@@ -17,6 +17,8 @@ from typing import Any
 
 import yaml
 
+from tracker_daemon.yaml_loader import load_yaml
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 # The bundled model: model/default/ beside the tracker_daemon package (repository or site-packages).
 DEFAULT_MODEL = REPO_ROOT / "model" / "default"
@@ -219,8 +221,16 @@ def _parse_output(d: Any, where: str) -> OutputConfig:
 
 
 def parse_output_spec(spec: str, where: str = "--output") -> OutputConfig:
-    """``vmc``, ``vrchat:192.168.1.20``, ``vmc:127.0.0.1:39540`` -> OutputConfig."""
-    parts = str(spec).strip().split(":")
+    """``vmc``, ``vrchat:192.168.1.20``, ``vmc:127.0.0.1:39540``, ``vmc:[::1]:39540`` -> OutputConfig."""
+    text = str(spec).strip()
+    kind, _, rest = text.partition(":")
+    if rest.startswith("["):  # an IPv6 address, bracketed as in URLs: [::1] or [::1]:PORT
+        addr, close, tail = rest[1:].partition("]")
+        if not close or (tail and not tail.startswith(":")):
+            raise ConfigError(f"{where}: expected KIND:[IPv6]:PORT, found {spec!r}")
+        parts = [kind, addr] + ([tail[1:]] if tail else [])
+    else:
+        parts = text.split(":")
     if not parts[0]:
         raise ConfigError(f"{where}: empty output (expected KIND[:HOST[:PORT]], e.g. vrchat:127.0.0.1:9000)")
     host = parts[1] if len(parts) > 1 and parts[1] else "127.0.0.1"
@@ -283,7 +293,7 @@ def load_config(path: str | Path | None) -> DaemonConfig:
     except UnicodeDecodeError as e:  # PowerShell 5's `>` writes UTF-16
         raise ConfigError(f"{path}: not UTF-8 text (byte {e.start}): save it as UTF-8") from None
     try:
-        doc = yaml.safe_load(text)
+        doc = load_yaml(text)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" line {mark.line + 1}:" if mark is not None else ""

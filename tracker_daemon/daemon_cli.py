@@ -338,7 +338,7 @@ def build_daemon(cfg: DaemonConfig, calibration, backend=None, status: StatusLin
 
     backend = backend if backend is not None else make_backend(cfg)
     engine = engine if engine is not None else make_engine(cfg.engine, cfg.model, cfg.threads)
-    _check_rate_matches_model(engine, cfg.rate_hz)
+    _check_rate_matches_model(engine, cfg.rate_hz, cfg.source)
     outputs = make_outputs(cfg)
     recorder = BVHRecorder() if cfg.bvh_out else None
     paced = cfg.backend != "replay" or cfg.realtime
@@ -465,11 +465,12 @@ def add_bench_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
     return p
 
 
-def _check_rate_matches_model(engine, rate_hz: float) -> None:
+def _check_rate_matches_model(engine, rate_hz: float, source: str = "") -> None:
     model_fps = getattr(getattr(engine, "metadata", None), "fps", None)
     if model_fps is not None and abs(float(model_fps) - float(rate_hz)) > 1e-6:
         # The window would hold frames at another rate than the model was trained on.
-        raise _user_error(f"rate_hz {rate_hz:g} differs from the model's frame rate {float(model_fps):g} Hz: "
+        where = f"{source}: " if source else ""
+        raise _user_error(f"{where}rate_hz {rate_hz:g} differs from the model's frame rate {float(model_fps):g} Hz: "
                           f"run at --rate {float(model_fps):g}")
 
 
