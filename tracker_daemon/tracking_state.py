@@ -50,6 +50,8 @@ SHORT_NAMES = ("hip", "lfoot", "rfoot", "hmd", "lhand", "rhand")
 # Anchor of each sparse joint when its device is lost: Hips for all but itself, Head for Hips.
 ANCHOR = (3, 0, 0, 0, 0, 0)
 
+_ANCHORS = np.array(ANCHOR)
+
 # Update order: the head first, so that the pelvis (anchored to the head) sees this frame's head.
 _ORDER = (3, 0, 1, 2, 4, 5)
 
@@ -169,6 +171,13 @@ class TrackingState:
         rot = np.asarray(rotations, dtype=float)
         out_p, out_q = self._out_pos, self._out_rot
         prev_states = list(self.states)
+        # Where each tracked joint sits relative to its tracked anchor, all six at once (the
+        # steady state's only work: six separate small products cost more than the rest).
+        both = ok & ok[_ANCHORS]
+        if both.any():
+            rel_p, rel_q = self._rel(pos[both], rot[both], pos[_ANCHORS[both]], rot[_ANCHORS[both]])
+            self._good_rel_pos[both], self._good_rel_rot[both] = rel_p, rel_q
+            self._good_rel[both] = True
         for k in _ORDER:
             prev = prev_states[k]
             a = ANCHOR[k]
@@ -180,9 +189,6 @@ class TrackingState:
                         log.info("%s is tracking again", self._name(k))
                 self._announced[k] = False
                 self._anchored[k] = False
-                if ok[a]:  # where it sits relative to the body, in case it is lost next
-                    self._good_rel_pos[k], self._good_rel_rot[k] = self._rel(pos[k], rot[k], pos[a], rot[a])
-                    self._good_rel[k] = True
                 p, q, fading = self._faded(k, pos[k], rot[k])
                 out_p[k], out_q[k] = p, q
                 self.states[k] = RESUMING if fading else OK
