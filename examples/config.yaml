@@ -14,7 +14,7 @@ realtime: true
 loop: false
 
 # The calibration from `sparseposer-daemon calibrate` (default: the per-user config folder,
-# ~/.config/sparseposer/calibration.yaml, or %APPDATA%\sparseposer\calibration.yaml on Windows).
+# $XDG_CONFIG_HOME or ~/.config/sparseposer/calibration.yaml, or %APPDATA%\sparseposer\calibration.yaml on Windows).
 # calibration: calibration.yaml
 
 # Pose engine: onnx (SparsePoser through onnxruntime, the product) or ik (analytic IK baseline).
