@@ -183,6 +183,8 @@ def load_calibration(path: str | Path):
         dims[str(k)] = float(x)
     pl = _table(path, "placement", doc.get("placement", {"root": [0, 0, 0], "yaw_deg": 0}))
     root = _numbers(path, "placement.root", pl.get("root", [0, 0, 0]), 3)
+    if np.abs(root).max() > 1000.0:
+        raise CalibrationFileError(path, "placement.root", "more than 1 km from the tracking origin")
     yaw = _numbers(path, "placement.yaw_deg", [pl.get("yaw_deg", 0.0)], 1)[0]
 
     devs = _table(path, "devices", doc.get("devices"))

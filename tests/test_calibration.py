@@ -382,6 +382,8 @@ def test_bad_calibration_files(synth_logs, tmp_path):
     cases.append((d, r"format: not a calibration file"))
     d = copy.deepcopy(doc); d["devices"]["Hips"]["translation"] = [10 ** 400, 0, 0]
     cases.append((d, r"devices\.Hips\.translation: must be a list of 3 finite numbers"))
+    d = copy.deepcopy(doc); d["placement"]["root"] = [1e300, 0, 0]
+    cases.append((d, r"placement\.root: more than 1 km"))
     d = copy.deepcopy(doc); d["devices"]["RightHand"]["pivot"] = "yes"
     cases.append((d, r"devices\.RightHand\.pivot: must be a mapping, found str"))
     for i, (d, msg) in enumerate(cases):

@@ -29,6 +29,10 @@ def write_atomic(path: str | Path, data: bytes | str, gzip_level: int | None = N
         raw = gzip.compress(raw, compresslevel=gzip_level, mtime=0)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        if os.name == "posix":  # mkstemp makes it 0600: give it the permissions a plain open() would
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)
         with os.fdopen(fd, "wb") as f:
             f.write(raw)
             f.flush()
