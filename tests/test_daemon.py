@@ -144,8 +144,10 @@ def test_pacer_sleeps_then_yields_near_the_deadline():
     assert all(s == 0 for s in c.sleeps[1:]) and len(c.sleeps) > 1  # then yields
 
 
-def test_pacer_margin_grows_where_sleeps_overshoot():
-    """A Windows-like 15.6 ms timer: sleeps overshoot, the margin adapts, deadlines are still met."""
+@pytest.mark.parametrize("phase, work", [(0.0, 0.002), (0.0052, 0.001), (0.0104, 0.004)])
+def test_pacer_margin_grows_where_sleeps_overshoot(phase, work):
+    """A Windows-like 15.6 ms timer: sleeps overshoot, the margin adapts, deadlines are still met,
+    and the probes for a finer timer (every 5, 10, 20... s of yielding) cost a late tick only rarely."""
 
     class CoarseClock(FakeClock):
         def sleep(self, s: float) -> None:
@@ -156,16 +158,19 @@ def test_pacer_margin_grows_where_sleeps_overshoot():
             self.t = (math.floor(self.t / q) + 1) * q + (math.ceil(s / q) - 1) * q  # next timer ticks
 
     c = CoarseClock()
+    c.t += phase  # where the deadlines fall in the timer's 15.6 ms cycle
     p = Pacer(60.0, clock=c, sleep=c.sleep)
     p.start()
     late = []
-    for _ in range(300):
+    for _ in range(3600):  # a minute: long enough for several probes
         late.append(p.wait())
-        c.t += 0.002
+        c.t += work
         p.finish()
     assert p.margin > 0.01
-    assert np.percentile(late[50:], 99) < 0.001  # after adapting, the ticks start on time
-    assert p.overruns <= 5
+    late = np.array(late[50:])
+    assert np.percentile(late, 99) < 0.001  # after adapting, the ticks start on time
+    assert (late > 0.001).sum() <= 5  # of 3550 ticks (measured 0-4 over 21 phases and loads)
+    assert 1 <= p.probes <= 6 and p.overruns <= 5
 
 
 def test_pacer_recovers_from_one_late_wake_up():
@@ -341,6 +346,9 @@ def test_config_unknown_key_and_wrong_type_name_file_and_key(tmp_path):
     f.write_text("rate_hz: 60\nquiet: true\nrate_hz: 90\n")  # the second would silently win in plain YAML
     with pytest.raises(ConfigError, match=r"cfg.yaml: line 3: 'rate_hz' is given twice \(first on line 1\)"):
         load_config(f)
+    f.write_text("outputs:\n  - &o {kind: vrchat, host: 192.168.1.20}\n  - <<: *o\n    kind: vmc\n")
+    merged = load_config(f)  # YAML merge keys are not duplicates
+    assert [(o.kind, o.host) for o in merged.outputs] == [("vrchat", "192.168.1.20"), ("vmc", "192.168.1.20")]
     f.write_text("hold_s: 1" + "0" * 400 + "\n")
     with pytest.raises(ConfigError, match=r"cfg.yaml: hold_s: .* is out of range"):
         load_config(f)
@@ -391,6 +399,11 @@ def test_config_paths_relative_to_the_file_and_cli_overrides(tmp_path):
         apply_overrides(cfg, engine="magic")
     with pytest.raises(ConfigError, match="log"):
         config_from_dict({"backend": "replay"}, "x.yaml")
+    before = apply_overrides(cfg, quiet=True)
+    after = apply_overrides(before, rate_hz=60.0)
+    after.outputs[0].host = "10.0.0.9"
+    after.outputs.append(after.outputs[0])
+    assert before.outputs[0].host == "192.168.1.5" and len(before.outputs) == 2  # a new config, not a view
     for key, bad in (("duration_s", float("nan")), ("hold_s", float("nan")), ("hold_s", -1.0), ("duration_s", 0.0)):
         with pytest.raises(ConfigError, match=rf"{key}: must be"):
             apply_overrides(cfg, **{key: bad})

@@ -18,6 +18,17 @@ import tempfile
 from pathlib import Path
 
 
+def _read_umask() -> int:
+    if not hasattr(os, "fchmod"):
+        return 0
+    mask = os.umask(0o022)  # read at import, before any thread could create files meanwhile
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _read_umask()
+
+
 def write_atomic(path: str | Path, data: bytes | str, gzip_level: int | None = None) -> Path:
     """Write ``data`` (text as UTF-8) to ``path`` atomically; gzip it when ``gzip_level`` is given."""
     path = Path(path)
@@ -29,11 +40,9 @@ def write_atomic(path: str | Path, data: bytes | str, gzip_level: int | None = N
         raw = gzip.compress(raw, compresslevel=gzip_level, mtime=0)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        if os.name == "posix":  # mkstemp makes it 0600: give it the permissions a plain open() would
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(tmp, 0o666 & ~umask)
         with os.fdopen(fd, "wb") as f:
+            if hasattr(os, "fchmod"):  # POSIX: mkstemp makes it 0600; give it what a plain open() would
+                os.fchmod(f.fileno(), 0o666 & ~_UMASK)
             f.write(raw)
             f.flush()
             os.fsync(f.fileno())

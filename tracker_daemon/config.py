@@ -8,6 +8,7 @@ key (``config.yaml: outputs[1].port: must be an integer, found 'abc'``).
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import inspect
 import math
@@ -309,7 +310,9 @@ def apply_overrides(cfg: DaemonConfig, **overrides: Any) -> DaemonConfig:
     for k in overrides:
         if k not in names:
             raise ConfigError(f"command line: {k}: unknown setting")
-    out = dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
+    given = {k: v for k, v in overrides.items() if v is not None}
+    given.setdefault("outputs", copy.deepcopy(cfg.outputs))  # callers edit the outputs in place
+    out = dataclasses.replace(cfg, **given)
     return out.validate("command line" if not cfg.source else f"{cfg.source} + command line")
 
 

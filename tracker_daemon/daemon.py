@@ -23,8 +23,10 @@ timer resolution is also raised to 1 ms for the loop's lifetime
 (``timeBeginPeriod``), undone at the end. A margin as long as the period means
 yielding all the time (a core's worth of ``sleep(0)``): right for coarse timers,
 wrong after one late wake-up (the game or the compositor took the core). So a
-wait that has only yielded for ``PROBE_AFTER_S`` probes with one real sleep and
-starts the overshoot estimate afresh from what that sleep shows.
+wait that has only yielded for ``PROBE_AFTER_S`` probes with one short real
+sleep (1 ms, early in the wait, so that even a coarse timer rarely makes the
+tick late): a fine overshoot starts the estimate afresh; a coarse one keeps it
+and waits twice as long before the next probe (up to ``PROBE_MAX_S``).
 """
 from __future__ import annotations
 
@@ -84,6 +86,8 @@ class _WindowsTimer:
 
 
 PROBE_AFTER_S = 5.0  # only yields this long: try one real sleep again
+PROBE_MAX_S = 60.0  # where the timer is really coarse, probe no more often than this
+PROBE_SLEEP_S = 0.001
 
 
 class Pacer:
@@ -102,7 +106,9 @@ class Pacer:
         self.missed = 0
         self.probes = 0  # real sleeps tried after only yielding for PROBE_AFTER_S
         self._yield_only_waits = 0  # consecutive waits that never slept
-        self._probe_after = max(1, int(round(PROBE_AFTER_S / self.period)))
+        self._probe_first = max(1, int(round(PROBE_AFTER_S / self.period)))
+        self._probe_most = max(1, int(round(PROBE_MAX_S / self.period)))
+        self._probe_after = self._probe_first
 
     @property
     def margin(self) -> float:
@@ -125,16 +131,25 @@ class Pacer:
             if rem <= 0:
                 self._yield_only_waits = 0 if slept else self._yield_only_waits + 1
                 return -rem
-            probe = not slept and self._yield_only_waits >= self._probe_after and rem > self.base_margin
-            if rem > self.margin or probe:
-                want = rem - (self.base_margin if probe else self.margin)
+            probe = (not slept and self._yield_only_waits >= self._probe_after
+                     and rem > self.base_margin + PROBE_SLEEP_S)
+            if probe:
+                self.sleep(PROBE_SLEEP_S)
+                over = self.clock() - now - PROBE_SLEEP_S
+                self.probes += 1
+                self._yield_only_waits = 0
+                if over < self.base_margin:  # sleeps are fine again: forget the old worst case
+                    self.oversleep = max(over, 0.0)
+                    self._probe_after = self._probe_first
+                else:  # a coarse timer: keep yielding, and probe less often
+                    self.oversleep = max(over, self.oversleep)
+                    self._probe_after = min(2 * self._probe_after, self._probe_most)
+                slept = True
+            elif rem > self.margin:
+                want = rem - self.margin
                 self.sleep(want)
                 over = self.clock() - now - want
-                if probe:  # what sleeps overshoot by now, forgetting the old worst case
-                    self.probes += 1
-                    self.oversleep = max(over, 0.0)
-                else:
-                    self.oversleep = max(over, self.oversleep * 0.995) if over > 0 else self.oversleep * 0.995
+                self.oversleep = max(over, self.oversleep * 0.995) if over > 0 else self.oversleep * 0.995
                 slept = True
             else:
                 self.sleep(0)  # yield the core, keep the precision of the perf counter
