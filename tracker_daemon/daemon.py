@@ -490,6 +490,7 @@ class Daemon:
                     pacer.finish()
                     stats.overruns = base_overruns + pacer.overruns
                     stats.missed_deadlines = base_missed + pacer.missed
+                    stats.extra["pacer_probes"] = pacer.probes  # > 0: sleeps were seen to overshoot a period
                 if n % mem_every == 0:
                     stats.sample_memory()
                 if self.status is not None and self.tracking is not None:
