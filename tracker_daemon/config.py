@@ -172,10 +172,10 @@ def _check_output(o: OutputConfig, where: str) -> None:
     if o.port is not None and not (0 < int(o.port) < 65536):
         raise ConfigError(f"{where}.port: must be 1..65535, found {o.port!r}")
     if o.host is not None:
-        try:
-            str(o.host).encode("idna")  # what resolving does first: an empty or 64+ character label fails
-        except UnicodeError:
-            raise ConfigError(f"{where}.host: {o.host!r} is not a valid host name") from None
+        from tracker_daemon.outputs.osc_sender import host_name_problem
+
+        if host_name_problem(o.host):
+            raise ConfigError(f"{where}.host: {o.host!r} is not a valid host name")
     known = output_option_names(o.kind)
     if known is not None:
         for k in o.options:

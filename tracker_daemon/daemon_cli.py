@@ -23,6 +23,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from tracker_daemon.atomic_file import check_output_path
 from tracker_daemon.config import (
     DEFAULT_CALIBRATION,
     DEFAULT_MODEL,
@@ -36,7 +37,6 @@ from tracker_daemon.config import (
     load_config,
     parse_output_spec,
 )
-from tracker_daemon.atomic_file import check_output_path
 from tracker_daemon.status import StatusLine, format_summary, rss_bytes, write_json_atomic
 
 log = logging.getLogger(__name__)

@@ -126,6 +126,16 @@ class OutputStats:
         return dict(self.__dict__)
 
 
+def host_name_problem(host: str) -> str | None:
+    """Why ``host`` cannot be resolved at all (say, an empty or 64+ character label), or None.
+    The same check getaddrinfo's IDNA step makes, without a lookup."""
+    try:
+        str(host).encode("idna")
+    except UnicodeError as e:
+        return str(e)
+    return None
+
+
 class OSCSender:
     """A UDP socket to one OSC destination that never raises for network trouble.
 
@@ -150,10 +160,9 @@ class OSCSender:
         if not isinstance(port, int) or not 0 < port < 65536:
             raise ValueError(f"{name}: OSC port must be an integer in 1..65535, got {port!r}")
         self.host = str(host)
-        try:
-            self.host.encode("idna")  # what getaddrinfo does first; an empty or 64+ character label fails here
-        except UnicodeError as e:
-            raise ValueError(f"{name}: host {self.host!r} is not a valid host name ({e})") from None
+        problem = host_name_problem(self.host)
+        if problem:
+            raise ValueError(f"{name}: host {self.host!r} is not a valid host name ({problem})")
         self.port = port
         self.name = name
         self.stats = stats if stats is not None else OutputStats()
