@@ -38,7 +38,7 @@ import yaml
 
 from tracker_daemon.atomic_file import write_atomic
 from tracker_daemon.kinematics.skeleton import JOINT_NAMES, PARENTS, Skeleton
-from tracker_daemon.yaml_loader import DuplicateKeyError, load_yaml
+from tracker_daemon.yaml_loader import DuplicateKeyError, error_line, load_yaml
 
 FORMAT = "sparseposer-calibration"
 VERSION = 1
@@ -144,8 +144,7 @@ def load_calibration(path: str | Path):
     try:
         doc = load_yaml(text)
     except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f"line {mark.line + 1}" if mark is not None else None
+        where = error_line(e)
         what = e.problem if isinstance(e, DuplicateKeyError) else "not valid YAML"
         raise CalibrationFileError(path, where, what) from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:

@@ -18,7 +18,7 @@ from typing import Any
 
 import yaml
 
-from tracker_daemon.yaml_loader import load_yaml
+from tracker_daemon.yaml_loader import error_line, load_yaml
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 # The bundled model: model/default/ beside the tracker_daemon package (repository or site-packages).
@@ -296,8 +296,7 @@ def load_config(path: str | Path | None) -> DaemonConfig:
     try:
         doc = load_yaml(text)
     except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f" line {mark.line + 1}:" if mark is not None else ""
+        where = f" {error_line(e)}:" if error_line(e) else ""
         problem = getattr(e, "problem", None) or "not valid YAML"
         raise ConfigError(f"{path}:{where} {problem}") from None
     return config_from_dict(doc, str(path), base=path.resolve().parent)

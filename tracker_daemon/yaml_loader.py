@@ -39,6 +39,12 @@ def _mapping(loader: _StrictLoader, node: yaml.MappingNode, deep: bool = False) 
 _StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _mapping)
 
 
+def error_line(e: yaml.YAMLError) -> str | None:
+    """``"line N"`` (1-based) where a YAML error was found, if it says."""
+    mark = getattr(e, "problem_mark", None)
+    return f"line {mark.line + 1}" if mark is not None else None
+
+
 def load_yaml(text: str) -> Any:
     """Like ``yaml.safe_load``, but a duplicate key raises :class:`DuplicateKeyError` (a YAMLError)."""
     return yaml.load(text, Loader=_StrictLoader)  # noqa: S506 - a SafeLoader subclass

@@ -19,7 +19,7 @@ import yaml
 from tracker_daemon.kinematics import fk, quat
 from tracker_daemon.kinematics.skeleton import JOINT_NAMES, PARENTS
 from tracker_daemon.motion.bvh import BVHMotion
-from tracker_daemon.yaml_loader import load_yaml
+from tracker_daemon.yaml_loader import error_line, load_yaml
 
 _AXIS_VEC = {"X": np.array([1.0, 0, 0]), "Y": np.array([0, 1.0, 0]), "Z": np.array([0, 0, 1.0])}
 
@@ -44,8 +44,7 @@ class JointMap:
         except UnicodeDecodeError as e:
             raise JointMapError(f"{path}: not UTF-8 text (byte {e.start}): save it as UTF-8") from None
         except yaml.YAMLError as e:
-            mark = getattr(e, "problem_mark", None)
-            where = f" line {mark.line + 1}:" if mark is not None else ""
+            where = f" {error_line(e)}:" if error_line(e) else ""
             raise JointMapError(f"{path}:{where} {getattr(e, 'problem', None) or 'not valid YAML'}") from None
         return cls.from_dict(doc, source=str(path))
 
