@@ -75,9 +75,9 @@ class Calibration:
 
     def tpose_joints(self) -> tuple[np.ndarray, np.ndarray]:
         """World positions (J, 3) and rotations (J, 4) of the calibration T-pose."""
-        yaw = quat.from_yaw(np.radians(self.yaw_deg))
-        p = quat.rotate(np.broadcast_to(yaw, (len(self.skeleton.names), 4)), self.skeleton.tpose_positions())
-        return p + self.root, np.broadcast_to(yaw, p.shape[:-1] + (4,)).copy()
+        yaw = np.broadcast_to(quat.from_yaw(np.radians(self.yaw_deg)), (len(self.skeleton.names), 4))
+        pos, rot = self.skeleton.tpose()
+        return quat.rotate(yaw, pos) + self.root, quat.mul(yaw, rot)
 
     def reset(self) -> None:
         """Pick up edited offsets."""

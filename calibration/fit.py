@@ -342,8 +342,9 @@ def solve(devices: dict[str, DevicePose], overrides: dict[str, str] | None = Non
     skeleton = Skeleton(offsets=scaled_offsets(s, a, l))
     qy = quat.from_yaw(np.array(yaw))
     J = len(skeleton.names)
-    jpos = quat.rotate(np.broadcast_to(qy, (J, 4)), skeleton.tpose_positions()) + root
-    jrot = np.broadcast_to(qy, (J, 4)).copy()
+    tpos, trot = skeleton.tpose()  # the feet flat as the mocap stands (skeleton.TPOSE_LOCAL)
+    jpos = quat.rotate(np.broadcast_to(qy, (J, 4)), tpos) + root
+    jrot = quat.mul(np.broadcast_to(qy, (J, 4)), trot)
     offsets: dict[Role, tuple[np.ndarray, np.ndarray]] = {}
     residuals: dict[Role, float] = {}
     for role, d in roles.items():

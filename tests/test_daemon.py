@@ -146,9 +146,10 @@ def test_ik_engine_follows_the_protocol():
     eng.set_skeleton(REFERENCE_OFFSETS)
     from tracker_daemon.kinematics.skeleton import SPARSE_JOINTS, Skeleton
 
-    tp = Skeleton().tpose_positions() + [0, 0.95, 0]
+    tp, tr = Skeleton().tpose()
+    tp = tp + [0, 0.95, 0]
     sp = np.tile(tp[SPARSE_JOINTS], (64, 1, 1))
-    sr = np.tile(quat.identity((6,)), (64, 1, 1))
+    sr = np.tile(tr[SPARSE_JOINTS], (64, 1, 1))
     loc = eng.infer(sp, sr)
     assert loc.shape == (N_JOINTS, 4)
     pos, _ = fk.forward_kinematics(loc, tp[0], REFERENCE_OFFSETS, PARENTS)

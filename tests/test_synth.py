@@ -9,7 +9,7 @@ import pytest
 from tracker_daemon.app.cli import main
 from tracker_daemon.backends.poselog import make_header, read_header, read_poselog
 from tracker_daemon.kinematics import quat
-from tracker_daemon.kinematics.skeleton import JOINT_INDEX
+from tracker_daemon.kinematics.skeleton import JOINT_INDEX, TPOSE_LOCAL
 from tracker_daemon.tools import synth as synth_module
 from tracker_daemon.tools.ground_truth import (
     SENSOR_JOINTS,
@@ -79,18 +79,20 @@ def test_tpose_prefix_and_trigger(made):
     assert log.header["synth"]["pivot"] == [111, 291]
     assert gt.tpose_end == 297 and gt.motion_start == 357
     still = gt.local_rotations[:111, 1:]
-    np.testing.assert_allclose(np.abs(still[..., 0]), 1.0, atol=1e-6)  # identity local rotations: the T-pose
+    # the calibration's T-pose: the canonical rest with the feet flat as the mocap stands
+    np.testing.assert_allclose(np.abs(np.sum(still * TPOSE_LOCAL[1:], axis=-1)), 1.0, atol=1e-6)
     np.testing.assert_allclose(gt.positions[:111], gt.positions[[0]].repeat(111, 0), atol=1e-6)
     # The pivot step turns the head and the wrists (and sways forearms, neck and chest a little); the hips,
     # legs and feet keep the T-pose.
-    turned = np.degrees(quat.angle(gt.local_rotations[111:291])).max(axis=0)
+    turned = np.degrees(quat.angle_between(gt.local_rotations[111:291], TPOSE_LOCAL)).max(axis=0)
     for name in ("Head", "LeftHand", "RightHand"):
         assert turned[JOINT_INDEX[name]] > 20.0, name
     for name in ("LeftLowerArm", "RightLowerArm", "Neck", "Chest"):
         assert 0.5 < turned[JOINT_INDEX[name]] < 5.0, name
     for name in ("Spine", "LeftUpperLeg", "LeftLowerLeg", "RightFoot", "LeftToes"):
         assert turned[JOINT_INDEX[name]] < 1e-6, name
-    np.testing.assert_allclose(np.abs(gt.local_rotations[291:gt.tpose_end, 1:, 0]), 1.0, atol=1e-6)
+    np.testing.assert_allclose(np.abs(np.sum(gt.local_rotations[291:gt.tpose_end, 1:] * TPOSE_LOCAL[1:], axis=-1)),
+                               1.0, atol=1e-6)
     # Arms horizontal, spread; the first motion root position and heading.
     p = gt.positions[0]
     assert abs(p[JOINT_INDEX["LeftHand"], 1] - p[JOINT_INDEX["LeftUpperArm"], 1]) < 1e-6

@@ -15,6 +15,7 @@ import numpy as np
 
 from tracker_daemon.engines.analytic_ik import IKBaseline, IKBaselineConfig
 from tracker_daemon.engines.analytic_ik_frame import FrameIK
+from tracker_daemon.kinematics.skeleton import JOINT_INDEX, TPOSE_LOCAL
 
 
 class IKPoseEngine:
@@ -32,7 +33,9 @@ class IKPoseEngine:
             self.set_skeleton(offsets)
 
     def set_skeleton(self, offsets: np.ndarray) -> None:
-        self._ik = FrameIK(IKBaseline(np.asarray(offsets, dtype=float), self.config))
+        # The toes at the T-pose's flat-foot rotation: the foot tracker's joint as the calibration measured it
+        toes_rest = TPOSE_LOCAL[[JOINT_INDEX["LeftToes"], JOINT_INDEX["RightToes"]]]
+        self._ik = FrameIK(IKBaseline(np.asarray(offsets, dtype=float), self.config, toes_rest))
         self._prev = None
 
     def infer(self, sparse_pos: np.ndarray, sparse_rot: np.ndarray) -> np.ndarray:

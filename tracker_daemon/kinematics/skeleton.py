@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from tracker_daemon.kinematics import quat
+
 JOINT_NAMES: tuple[str, ...] = (
     "Hips", "Spine", "Chest", "Neck", "Head",
     "LeftShoulder", "LeftUpperArm", "LeftLowerArm", "LeftHand",
@@ -80,6 +82,29 @@ REFERENCE_OFFSETS = np.array([
 ])
 
 
+# The T-pose a user stands in for calibration, as local rotations: the canonical rest (every frame
+# world-aligned, above) except the feet, which stand flat the way the mocap stands. In the canonical
+# rest the ankle -> toes bone is level, which no standing foot is: on the floor, the Bandai Namco
+# frames pitch the foot 40.5 degrees down (ankle above the ball of the foot) and the toes joint 23.4
+# (medians over the planted frames, toes still and at their lowest, of 46 feet of `normal`-style
+# clips in ../shared; interquartile ranges 39.7-41.6 and 23.0-24.9). The model learned feet like
+# that, so the calibration and `synth` stand in them too: a flat T-pose foot then reads as the
+# network's flat foot, not as one 23 degrees off.
+STANDING_FOOT_PITCH_DEG = 40.5
+STANDING_TOES_PITCH_DEG = 23.4
+
+
+def _pitch(deg: float) -> np.ndarray:
+    h = np.radians(deg) / 2.0  # about +X: toes down for positive angles
+    return np.array([np.cos(h), np.sin(h), 0.0, 0.0])
+
+
+TPOSE_LOCAL = np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (N_JOINTS, 1))
+for _side in ("Left", "Right"):
+    TPOSE_LOCAL[JOINT_INDEX[_side + "Foot"]] = _pitch(STANDING_FOOT_PITCH_DEG)
+    TPOSE_LOCAL[JOINT_INDEX[_side + "Toes"]] = _pitch(STANDING_TOES_PITCH_DEG - STANDING_FOOT_PITCH_DEG)
+
+
 @dataclass
 class Skeleton:
     """A canonical-topology skeleton with its own bone offsets (a user, an actor)."""
@@ -94,12 +119,21 @@ class Skeleton:
             raise ValueError(f"skeleton offsets must be ({len(self.names)}, 3), got {self.offsets.shape}")
 
     def tpose_positions(self) -> np.ndarray:
-        """World joint positions (J, 3) of the T-pose with the root at the origin."""
-        pos = np.zeros((len(self.names), 3))
+        """World joint positions (J, 3) of the T-pose (``TPOSE_LOCAL``: the feet flat) with the
+        root at the origin."""
+        return self.tpose()[0]
+
+    def tpose(self) -> tuple[np.ndarray, np.ndarray]:
+        """World joint positions (J, 3) and rotations (J, 4) of the T-pose, root at the origin
+        facing +Z: the pose the calibration takes the user to stand in."""
+        n = len(self.names)
+        pos, rot = np.zeros((n, 3)), np.zeros((n, 4))
+        rot[0] = (1.0, 0.0, 0.0, 0.0)
         for j, p in enumerate(self.parents):
             if p >= 0:
-                pos[j] = pos[p] + self.offsets[j]
-        return pos
+                pos[j] = pos[p] + quat.rotate(rot[p], self.offsets[j])
+                rot[j] = quat.mul(rot[p], TPOSE_LOCAL[j])
+        return pos, rot
 
     def bone_lengths(self) -> np.ndarray:
         return np.linalg.norm(self.offsets, axis=-1)

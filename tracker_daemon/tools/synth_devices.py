@@ -11,6 +11,7 @@ import numpy as np
 
 from tracker_daemon.backends.base import ButtonEvent, DeviceSample, FrameSample
 from tracker_daemon.kinematics import quat
+from tracker_daemon.kinematics.skeleton import JOINT_INDEX, Skeleton
 from tracker_daemon.tracking.sensors import (
     N_SENSORS,
     SENSOR_INDEX,
@@ -25,6 +26,7 @@ LOSS_RATE_PER_MIN: dict[Role, float] = {Role.HIPS: 1.5, Role.LEFT_FOOT: 1.5, Rol
                                         Role.LEFT_HAND: 0.5, Role.RIGHT_HAND: 0.5}
 
 _FLIP_Y = quat.from_axis_angle(np.array([0.0, 1.0, 0.0]), np.pi)  # device -Z -> joint +Z (forward)
+_TOES_TPOSE_INV = quat.conj(Skeleton().tpose()[1][JOINT_INDEX["LeftToes"]])  # the same pitch on both feet
 
 
 def _euler_deg(rng: np.random.Generator, yaw: float, pitch: float, roll: float) -> np.ndarray:
@@ -36,7 +38,7 @@ def _euler_deg(rng: np.random.Generator, yaw: float, pitch: float, roll: float) 
 def sample_mounts(seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Per-seed mounts, sensor order: rotations (6, 4) and translations (6, 3) of each
     device in its joint's frame. Joint frames are world-aligned in the T-pose
-    (+Z forward, +Y up, +X the avatar's left)."""
+    (+Z forward, +Y up, +X the avatar's left), except the toes', pitched with the flat foot."""
     rng = np.random.default_rng([int(seed), 2])
     rots, trans = [], []
     for s in SENSORS:
@@ -52,6 +54,9 @@ def sample_mounts(seed: int) -> tuple[np.ndarray, np.ndarray]:
             d = np.array([rng.uniform(-0.3, 0.3), rng.uniform(0.5, 1.0), -rng.uniform(0.6, 1.2)])
             t = d / np.linalg.norm(d) * rng.uniform(0.05, 0.10)
             q = quat.mul(_euler_deg(rng, 25.0, 15.0, 15.0), quat.from_axis_angle(np.array([1.0, 0, 0]), np.radians(-25.0)))
+            # drawn in world axes at the T-pose; the toes joint's own frame is pitched there (the foot
+            # stands flat, skeleton.TPOSE_LOCAL), so the mount is that placement seen from it
+            q, t = quat.mul(_TOES_TPOSE_INV, q), quat.rotate(_TOES_TPOSE_INV, t)
         else:  # Hips: on the back of the belt
             t = np.array([rng.uniform(-0.02, 0.02), rng.uniform(-0.03, 0.05), -rng.uniform(0.10, 0.15)])
             q = quat.mul(_euler_deg(rng, 10.0, 10.0, 10.0), _FLIP_Y)

@@ -7,7 +7,7 @@ from typing import Sequence
 import numpy as np
 
 from tracker_daemon.kinematics import quat
-from tracker_daemon.kinematics.skeleton import JOINT_INDEX, JOINT_NAMES
+from tracker_daemon.kinematics.skeleton import JOINT_INDEX, JOINT_NAMES, TPOSE_LOCAL
 from tracker_daemon.motion.resample import resample
 from tracker_daemon.motion.retarget import CanonicalMotion
 
@@ -111,7 +111,7 @@ def calibration_prefix(first_rot: np.ndarray, first_root: np.ndarray, root_y: fl
     pose (``first_rot`` (J, 4), ``first_root`` (3,)). Returns local rotations (n_pre, J, 4) and
     root positions (n_pre, 3)."""
     J = len(JOINT_NAMES)
-    t_rot = quat.identity((J,))
+    t_rot = TPOSE_LOCAL.copy()  # the calibration's T-pose: the feet flat as the mocap stands
     t_rot[0] = quat.from_yaw(np.array(quat.yaw_of(first_rot[0])))
     t_root = np.array([first_root[0], root_y, first_root[2]])
     pre_rot = np.broadcast_to(t_rot, (n_pre, J, 4)).copy()
