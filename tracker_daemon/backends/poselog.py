@@ -41,6 +41,7 @@ FORMAT = "sparseposer-poselog"
 VERSION = 1
 GZIP_MAGIC = b"\x1f\x8b"
 ON_ERROR = ("raise", "skip")
+_FLOAT = {float}
 
 
 class PoseLogError(ValueError):
@@ -154,9 +155,11 @@ def parse_device(d: Any, k: int) -> tuple[DeviceSample, bool]:
         raise _LineError(f"{where}: 'role' must be a string or null, found {role!r}")
     if not isinstance(m, list) or len(m) != 3 or not all(isinstance(r, list) and len(r) == 4 for r in m):
         raise _LineError(f"{where}: 'matrix' must be 3 rows of 4 numbers")
-    vals = [_finite(x, f"{where}: matrix entry") for r in m for x in r]
+    vals = m[0] + m[1] + m[2]
+    if set(map(type, vals)) != _FLOAT:  # (JSON's floats, as the daemon writes them, need no check)
+        vals = [_finite(x, f"{where}: matrix entry") for x in vals]
     matrix = np.array(vals, dtype=float).reshape(3, 4)
-    nonfinite = not all(math.isfinite(x) for x in vals)
+    nonfinite = not math.isfinite(sum(vals)) and not all(math.isfinite(x) for x in vals)  # (a finite sum: all are)
     flags = {}
     for key, default in (("pose_valid", True), ("connected", True)):
         v = d.get(key, default)

@@ -45,6 +45,9 @@ def local_from_global(global_rot: np.ndarray, parents: np.ndarray) -> np.ndarray
 
 
 _PARENT_LIST = [int(p) for p in PARENTS]  # the canonical skeleton's
+# Joint 0 is the root and the only joint without a parent (the loop below starts after it).
+assert _PARENT_LIST[0] < 0 and all(0 <= p < j for j, p in enumerate(_PARENT_LIST) if j)
+_CHILD_PARENTS = _PARENT_LIST[1:]
 
 
 def forward_kinematics_frame(local: np.ndarray, root: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -53,27 +56,28 @@ def forward_kinematics_frame(local: np.ndarray, root: np.ndarray, offsets: np.nd
     (for 21 joints numpy's per-call overhead costs more than the arithmetic)."""
     L = np.asarray(local, dtype=float).tolist()
     O = np.asarray(offsets, dtype=float).tolist()
-    r = [float(x) for x in np.asarray(root, dtype=float).reshape(3)]
-    G: list = [None] * len(_PARENT_LIST)
-    P: list = [None] * len(_PARENT_LIST)
-    for j, p in enumerate(_PARENT_LIST):
-        bw, bx, by, bz = L[j]
-        if p < 0:
-            G[j] = (bw, bx, by, bz)
-            P[j] = (r[0], r[1], r[2])
-            continue
+    rx, ry, rz = np.asarray(root, dtype=float).reshape(3).tolist()
+    G: list = [tuple(L[0])]
+    P: list = [(rx, ry, rz)]
+    g_flat: list = list(L[0])  # the same numbers, flat, for the arrays returned (one copy each)
+    p_flat: list = [rx, ry, rz]
+    for (bw, bx, by, bz), (vx, vy, vz), p in zip(L[1:], O[1:], _CHILD_PARENTS):
         aw, ax, ay, az = G[p]
-        G[j] = (aw * bw - ax * bx - ay * by - az * bz,
-                aw * bx + ax * bw + ay * bz - az * by,
-                aw * by - ax * bz + ay * bw + az * bx,
-                aw * bz + ax * by - ay * bx + az * bw)
+        g = (aw * bw - ax * bx - ay * by - az * bz,
+             aw * bx + ax * bw + ay * bz - az * by,
+             aw * by - ax * bz + ay * bw + az * bx,
+             aw * bz + ax * by - ay * bx + az * bw)
         # rotate the offset by the parent's world rotation: v + w t + u x t, t = 2 u x v
-        vx, vy, vz = O[j]
         tx = 2.0 * (ay * vz - az * vy)
         ty = 2.0 * (az * vx - ax * vz)
         tz = 2.0 * (ax * vy - ay * vx)
         px, py, pz = P[p]
-        P[j] = (px + vx + aw * tx + (ay * tz - az * ty),
-                py + vy + aw * ty + (az * tx - ax * tz),
-                pz + vz + aw * tz + (ax * ty - ay * tx))
-    return np.array(P), np.array(G)
+        q = (px + vx + aw * tx + (ay * tz - az * ty),
+             py + vy + aw * ty + (az * tx - ax * tz),
+             pz + vz + aw * tz + (ax * ty - ay * tx))
+        G.append(g)
+        P.append(q)
+        g_flat += g
+        p_flat += q
+    n = len(G)
+    return np.array(p_flat).reshape(n, 3), np.array(g_flat).reshape(n, 4)

@@ -19,6 +19,7 @@ convention (Unity's left-handed axes for VMC and VRChat) and sends.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
@@ -40,10 +41,20 @@ class BodyFrame:
     names: tuple[str, ...] = JOINT_NAMES
 
     def is_finite(self) -> bool:
-        return all(
-            np.all(np.isfinite(a))
-            for a in (self.local_rotations, self.root_position, self.world_positions, self.world_rotations)
-        )
+        return all_finite(self.local_rotations, self.root_position, self.world_positions, self.world_rotations)
+
+
+def all_finite(*arrays: Any) -> bool:
+    """Every number of these arrays (None: skipped) is finite. Checked by one sum each: a sum is finite
+    only if every term is (a sum of finite numbers that overflows takes the long way, one by one)."""
+    total = 0.0
+    with np.errstate(over="ignore", invalid="ignore"):
+        for a in arrays:
+            if a is not None:
+                total += float(np.add.reduce(a, axis=None))
+    if math.isfinite(total):
+        return True
+    return all(a is None or bool(np.all(np.isfinite(a))) for a in arrays)
 
 
 @runtime_checkable

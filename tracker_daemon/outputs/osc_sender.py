@@ -33,7 +33,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from tracker_daemon.outputs.base import BodyFrame
+from tracker_daemon.outputs.base import BodyFrame, all_finite
 
 log = logging.getLogger(__name__)
 
@@ -111,6 +111,44 @@ def encode_bundle(messages: Iterable[bytes], timetag: int = IMMEDIATELY) -> byte
         parts.append(struct.pack(">i", len(m)))
         parts.append(m)
     return b"".join(parts)
+
+
+class FloatBundle:
+    """One bundle whose layout never changes: each message's address, type tags and leading string are
+    fixed and only its float arguments are new each frame (a VMC or VRChat frame). The datagram is
+    built once with the encoders above; :meth:`pack` writes the frame's floats into it as big-endian
+    float32 in one numpy step (~2 us against ~15 us for 24 messages one by one, and ~6 us for one
+    ``struct`` pack of the whole bundle). numpy's float64 -> float32 is C's conversion, the same as
+    struct's ``>f``: the bytes are :func:`encode_bundle` 's (``tests/test_tick_parity.py``).
+
+    ``messages``: ``(address, number of floats, leading string or None)``, or an encoded message
+    that stays as it is (VMC's ``/VMC/Ext/OK``)."""
+
+    def __init__(self, messages: Sequence[tuple[str, int, str | None] | bytes], timetag: int = IMMEDIATELY) -> None:
+        encoded, at = [], []
+        offset = 16 + 4  # the bundle's head, then each message's size
+        for m in messages:
+            if isinstance(m, bytes):
+                msg, n = m, 0
+            else:
+                address, n, leading = m
+                msg = encode_floats(address, [0.0] * n, leading_string=leading)
+            start = offset + len(msg) - 4 * n  # the floats end each message
+            at.extend(range(start, start + 4 * n))
+            encoded.append(msg)
+            offset += len(msg) + 4
+        self._buf = np.frombuffer(encode_bundle(encoded, timetag), dtype=np.uint8).copy()
+        self._at = np.array(at, dtype=np.intp)
+        self.n_floats = len(at) // 4
+
+    def pack(self, values: Any) -> bytes:
+        """The datagram with ``values`` (``n_floats`` of them, in message order), which the caller has
+        checked are finite in float32 (:func:`all_finite_f32`)."""
+        v = np.asarray(values, dtype=float).reshape(-1)
+        if v.size != self.n_floats:
+            raise ValueError(f"this bundle carries {self.n_floats} floats, got {v.size}")
+        self._buf[self._at] = v.astype(">f4").view(np.uint8)
+        return self._buf.tobytes()
 
 
 @dataclass
@@ -263,7 +301,7 @@ _F32_MAX = float(np.finfo(np.float32).max)
 def all_finite_f32(values: Any) -> bool:
     """True if every value is finite and representable as an OSC float32."""
     a = np.asarray(values, dtype=float)
-    return bool(np.all(np.isfinite(a)) and np.all(np.abs(a) <= _F32_MAX))
+    return a.size == 0 or bool(np.abs(a).max() <= _F32_MAX)  # (NaN: the max is NaN, not <=)
 
 
 class OSCOutput:
@@ -303,12 +341,9 @@ class OSCOutput:
     @staticmethod
     def frame_is_finite(frame: BodyFrame) -> bool:
         """Every number in the frame is finite (pose, offsets, time, head fields)."""
-        if not frame.is_finite() or not np.isfinite(frame.t) or not np.all(np.isfinite(frame.offsets)):
-            return False
-        for a in (frame.head_position, frame.head_rotation):
-            if a is not None and not np.all(np.isfinite(a)):
-                return False
-        return True
+        return math.isfinite(frame.t) and all_finite(
+            frame.local_rotations, frame.root_position, frame.world_positions, frame.world_rotations,
+            frame.offsets, frame.head_position, frame.head_rotation)
 
     def _drop_nonfinite(self, frame: BodyFrame) -> None:
         self.stats.frames_dropped_nonfinite += 1

@@ -47,6 +47,8 @@ plus Unity's rules for the range ([0, 360)) and for gimbal lock.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from tracker_daemon.kinematics import quat
@@ -148,6 +150,47 @@ def unity_euler_deg(q_u: np.ndarray) -> np.ndarray:
     # mod can return exactly 360.0 for tiny negative inputs
     deg = np.where(deg >= 360.0, deg - 360.0, deg)
     return deg.reshape(shape + (3,))
+
+
+def world_euler_deg(q: np.ndarray) -> np.ndarray:
+    """``unity_euler_deg(to_unity_world_quat(q))`` of a few canonical world rotations (..., 4) w x y z
+    (VRChat's trackers), the same floats, in :func:`world_euler_rows` 's few steps."""
+    q = np.asarray(q, dtype=float)
+    rows = world_euler_rows(q.reshape(-1, 4).tolist())
+    return np.array(rows, dtype=float).reshape(q.shape[:-1] + (3,))
+
+
+def world_euler_rows(rows: list) -> list[tuple[float, float, float]]:
+    """:func:`world_euler_deg` of rows of plain floats (w, x, y, z), as tuples. The five matrix entries
+    the angles need in plain floats, in :func:`unity_euler_deg` 's order of operations; numpy's own
+    arcsin and arctan2 (math's may differ in the last bit) over all rows at once; degrees and the
+    [0, 360) range as numpy computes them (x * 180/pi; fmod and a sign fix). Near gimbal lock:
+    :func:`unity_euler_deg` itself."""
+    sin_x, num, den = [], [], []
+    for w, x, y, z in rows:
+        a, b, c, d = -z, w, -x, y  # S R M in Unity's x y z w, normalised in that order
+        n = math.sqrt(a * a + b * b + c * c + d * d)
+        if not (n >= 1e-12 or n != n):  # np.maximum(n, 1e-12)
+            n = 1e-12
+        w, x, y, z = d / n, a / n, b / n, c / n  # back in w x y z (still Unity's axes)
+        # quat.to_euler(., "yxz"): x = asin(-m12), y = atan2(m02, m22), z = atan2(m10, m11)
+        sin_x.append(min(max(-(2 * (y * z - w * x)), -1.0), 1.0))
+        num += (2 * (x * z + w * y), 2 * (x * y + w * z))
+        den += (1 - 2 * (x * x + y * y), 1 - 2 * (x * x + z * z))
+    k = len(rows)
+    if not k:
+        return []
+    a = np.array(sin_x + num + den)  # (one array for both calls)
+    ex = [math.degrees(v) for v in np.arcsin(a[:k]).tolist()]
+    if max(map(abs, ex)) > _NEAR_LOCK_DEG:
+        e = unity_euler_deg(to_unity_world_quat(np.array(rows, dtype=float)))
+        return [tuple(r) for r in e.tolist()]
+    yz = np.arctan2(a[k:3 * k], a[3 * k:]).tolist()
+    out = []
+    for i, ex_i in enumerate(ex):
+        e = [v % 360.0 for v in (ex_i, math.degrees(yz[2 * i]), math.degrees(yz[2 * i + 1]))]
+        out.append(tuple(v - 360.0 if v >= 360.0 else v for v in e))
+    return out
 
 
 def unity_quat_from_euler_deg(e: np.ndarray) -> np.ndarray:

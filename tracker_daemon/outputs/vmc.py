@@ -22,6 +22,8 @@ model's own bone frames, as the VMC specification recommends for VRM 1.0.
 from __future__ import annotations
 
 import logging
+import math
+import struct
 from typing import Any
 
 import numpy as np
@@ -30,10 +32,10 @@ from tracker_daemon.kinematics.skeleton import JOINT_NAMES, PARENTS
 from tracker_daemon.outputs.avatar import Avatar, load_avatar
 from tracker_daemon.outputs.base import BodyFrame
 from tracker_daemon.outputs.osc_sender import (
+    FloatBundle,
+    NonFiniteError,
     OSCOutput,
     all_finite_f32,
-    encode_bundle,
-    encode_floats,
     encode_message,
 )
 from tracker_daemon.outputs.vmc_pose import VMCPoser
@@ -47,6 +49,7 @@ VMC_DEFAULT_PORT = 39539
 CALIBRATION_STATES = {"uncalibrated": 0, "waiting": 1, "calibrating": 2, "calibrated": 3}
 CALIBRATION_MODES = {"normal": 0, "mr_normal": 1, "mr_floor": 2}
 ROOT_MODES = ("floor", "origin")
+_F32 = struct.Struct(">f")
 
 
 def _lookup(table: dict[str, int], value: Any, field: str) -> int:
@@ -96,6 +99,7 @@ class VMCOutput(OSCOutput):
         self.calibration_mode = _lookup(CALIBRATION_MODES, calibration_mode, "calibration_mode")
         self.tracking = 1
         self._t0: float | None = None
+        self._bundles: dict[tuple, FloatBundle] = {}  # by /VMC/Ext/OK's arguments (and the bones)
 
     def set_state(
         self,
@@ -119,32 +123,42 @@ class VMCOutput(OSCOutput):
             raise ValueError(f"vmc: frame joints {names} are not the canonical skeleton's")
         if not self.frame_is_finite(frame):
             return None
+        # The local and world rotations normalised as one stack (np.linalg.norm's arithmetic, row by row).
         local = np.asarray(frame.local_rotations, dtype=float)
-        wrot = np.asarray(frame.world_rotations, dtype=float)
-        if np.any(np.linalg.norm(local, axis=-1) < 1e-6) or np.any(np.linalg.norm(wrot, axis=-1) < 1e-6):
+        q = np.concatenate([local, np.asarray(frame.world_rotations, dtype=float)])
+        n = np.sqrt(np.add.reduce(q * q, axis=-1, keepdims=True))
+        if n.min() < 1e-6:
             return None
-        local = local / np.linalg.norm(local, axis=-1, keepdims=True)
-        wrot = wrot / np.linalg.norm(wrot, axis=-1, keepdims=True)
-        pose = self.poser.pose(local, wrot, np.asarray(frame.root_position, dtype=float).reshape(3),
+        q = q / n
+        j = len(local)
+        pose = self.poser.pose(q[:j], q[j:], np.asarray(frame.root_position, dtype=float).reshape(3),
                                np.asarray(frame.offsets, dtype=float), np.asarray(frame.world_positions, dtype=float))
-        bones = pose.bones
-        root_u = np.concatenate([pose.root_position, pose.root_rotation])
-        if not all_finite_f32(bones) or not all_finite_f32(root_u):
+        # root (position, rotation), the bones' rows, the time
+        values = np.concatenate([pose.root_position, pose.root_rotation, pose.bones.reshape(-1), [0.0]])
+        if not all_finite_f32(values[:-1]):
             return None
 
         if self._t0 is None:
             self._t0 = float(frame.t)
         t_rel = float(frame.t) - self._t0
+        if not math.isfinite(t_rel):  # (refused as encode_message refuses it)
+            raise NonFiniteError(f"/VMC/Ext/T: non-finite float argument {t_rel!r}")
+        try:
+            _F32.pack(t_rel)
+        except OverflowError:
+            raise NonFiniteError(f"/VMC/Ext/T: float argument {t_rel!r} exceeds float32") from None
+        values[-1] = t_rel
+        return self._bundle(pose.names).pack(values)
 
-        msgs = [encode_floats("/VMC/Ext/Root/Pos", root_u.tolist(), leading_string="root")]
-        rows = bones.tolist()
-        for j, name in enumerate(pose.names):
-            msgs.append(encode_floats("/VMC/Ext/Bone/Pos", rows[j], leading_string=name))
-        msgs.append(encode_message("/VMC/Ext/OK", (
-            ("i", self.loaded), ("i", self.calibration_state), ("i", self.calibration_mode), ("i", self.tracking),
-        )))
-        msgs.append(encode_message("/VMC/Ext/T", (("f", t_rel),)))
-        return encode_bundle(msgs)
+    def _bundle(self, names: tuple[str, ...]) -> FloatBundle:
+        """This frame's layout: the root, one message per bone, the state (its current arguments), the time."""
+        ok = (self.loaded, self.calibration_state, self.calibration_mode, self.tracking)
+        b = self._bundles.get((ok, names))
+        if b is None:
+            b = self._bundles[ok, names] = FloatBundle(
+                [("/VMC/Ext/Root/Pos", 7, "root")] + [("/VMC/Ext/Bone/Pos", 7, name) for name in names]
+                + [encode_message("/VMC/Ext/OK", [("i", v) for v in ok]), ("/VMC/Ext/T", 1, None)])
+        return b
 
 
 # The bone hierarchy the bones are local to (for receivers and tests that rebuild the body).

@@ -47,6 +47,10 @@ UPPER_CHEST = ("auto", "omit")
 ANKLE_HEIGHT_M = 0.07
 _LEG = [JOINT_INDEX[n] for n in ("LeftUpperLeg", "LeftLowerLeg", "LeftFoot")]
 _HIPS = 0
+# to_unity_quat (M R M: x, -y, -z, w) and to_unity_world_quat (S R M: -z, w, -x, y) as a gather and signs
+_LOCAL_ORDER, _LOCAL_SIGN = np.array([1, 2, 3, 0]), np.array([1.0, -1.0, -1.0, 1.0])
+_WORLD_ORDER, _WORLD_SIGN = np.array([3, 0, 1, 2]), np.array([-1.0, 1.0, -1.0, 1.0])
+_BODY = np.array([-1.0, 1.0, 1.0])  # to_unity_offset
 
 
 def standing_hips_height(offsets: np.ndarray) -> float:
@@ -83,6 +87,7 @@ class VMCPoser:
         self.mode = bone_positions
         self.root_mode = root
         self.hips_height = None if hips_height is None else float(hips_height)
+        self._standing: tuple[tuple, float] | None = None  # (offsets, standing_hips_height of them)
         if avatar is None:
             self.names = JOINT_NAMES
             self._joint = np.arange(len(JOINT_NAMES))
@@ -117,11 +122,19 @@ class VMCPoser:
         self._hips_rest_world = a.world_pos[a.bones["Hips"]].copy()
 
     def user_hips_height(self, offsets: np.ndarray) -> float:
-        return self.hips_height if self.hips_height is not None else standing_hips_height(offsets)
+        if self.hips_height is not None:
+            return self.hips_height
+        a = np.asarray(offsets, dtype=float)
+        key = (a.shape, a.tobytes())  # (the same skeleton every frame: estimated once)
+        if self._standing is None or self._standing[0] != key:
+            self._standing = (key, standing_hips_height(offsets))
+        return self._standing[1]
 
     # -- per frame
     def pose(self, local: np.ndarray, world_rot: np.ndarray, hips_pos: np.ndarray, offsets: np.ndarray,
              world_pos: np.ndarray) -> VMCPose:
+        if self.avatar is None and self.mode == "none":
+            return self._canonical_pose(local, world_rot, hips_pos, offsets)
         hips_u = to_unity_position(hips_pos)
         h_user = self.user_hips_height(offsets)
         if self.avatar is None:
@@ -150,6 +163,20 @@ class VMCPoser:
         root, pos[hips_k] = self._split_hips(hips_u, scale, self._hips_rest_world, self._ap_pos[hips_k],
                                              quat.conj(self._g_ap_inv[hips_k]))
         return VMCPose(root, np.array([0.0, 0.0, 0.0, 1.0]), self.names, np.concatenate([pos, rot], axis=-1))
+
+    def _canonical_pose(self, local: np.ndarray, world_rot: np.ndarray, hips_pos: np.ndarray,
+                        offsets: np.ndarray) -> VMCPose:
+        """:meth:`pose` without an avatar, bone positions ``none`` (the default), in a few whole-array
+        steps: the same floats (sign flips and gathers are exact; x - 0.0 is x)."""
+        h_user = self.user_hips_height(offsets)
+        bones = np.empty((len(self.names), 7))
+        np.multiply(offsets, _BODY, out=bones[:, :3])
+        np.multiply(local[:, _LOCAL_ORDER], _LOCAL_SIGN, out=bones[:, 3:])
+        np.multiply(world_rot[_HIPS, _WORLD_ORDER], _WORLD_SIGN, out=bones[_HIPS, 3:])
+        bones[_HIPS, :3] = (0.0, h_user, 0.0)  # the Hips' rest offset; the root carries the rest
+        x, y, z = np.asarray(hips_pos, dtype=float).reshape(3).tolist()
+        root = np.array([x, y - h_user, -z])  # to_unity_position(hips) - rest hips
+        return VMCPose(root, np.array([0.0, 0.0, 0.0, 1.0]), self.names, bones)
 
     def _split_hips(self, hips_u: np.ndarray, scale: float, rest_hips_world: np.ndarray, ap_pos: np.ndarray,
                     ap_rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -29,23 +29,15 @@ few. See ``docs/outputs.md``.
 from __future__ import annotations
 
 import logging
+import math
 from typing import Sequence
 
 import numpy as np
 
 from tracker_daemon.kinematics.skeleton import JOINT_INDEX, JOINT_NAMES
 from tracker_daemon.outputs.base import BodyFrame
-from tracker_daemon.outputs.osc_sender import (
-    OSCOutput,
-    all_finite_f32,
-    encode_bundle,
-    encode_floats,
-)
-from tracker_daemon.outputs.unity import (
-    to_unity_position,
-    to_unity_world_quat,
-    unity_euler_deg,
-)
+from tracker_daemon.outputs.osc_sender import _F32_MAX, FloatBundle, OSCOutput
+from tracker_daemon.outputs.unity import world_euler_rows
 
 log = logging.getLogger(__name__)
 
@@ -120,6 +112,16 @@ class VRChatOutput(OSCOutput):
             (f"/tracking/trackers/{s}/position", f"/tracking/trackers/{s}/rotation")
             for s in range(1, len(self.trackers) + 1)
         ]
+        self._pos_rows, self._rot_rows = self._pos_idx.tolist(), self._rot_idx.tolist()
+        self._bundles: dict[bool, FloatBundle] = {}  # with and without the head
+
+    def _bundle(self, head: bool) -> FloatBundle:
+        b = self._bundles.get(head)
+        if b is None:
+            addresses = self._addresses + ([("/tracking/trackers/head/position", "/tracking/trackers/head/rotation")]
+                                           if head else [])
+            b = self._bundles[head] = FloatBundle([(a, 3, None) for pair in addresses for a in pair])
+        return b
 
     def set_state(self, *, tracking: bool) -> None:
         """Nothing to do: VRChat's OSC trackers carry no tracking status."""
@@ -131,31 +133,24 @@ class VRChatOutput(OSCOutput):
             return None
         wpos = np.asarray(frame.world_positions, dtype=float)
         wrot = np.asarray(frame.world_rotations, dtype=float)
-
-        pos = wpos[self._pos_idx]
-        rot = wrot[self._rot_idx]
-        if self.send_head:
+        # A few rows: plain floats (every one is finite: frame_is_finite checked each array they come from).
+        p_all, r_all = wpos.tolist(), wrot.tolist()
+        pos = [p_all[i] for i in self._pos_rows]
+        rot = [r_all[i] for i in self._rot_rows]
+        head = self.send_head
+        if head:
             hp = frame.head_position if frame.head_position is not None else wpos[JOINT_INDEX["Head"]]
             hr = frame.head_rotation if frame.head_rotation is not None else wrot[JOINT_INDEX["Head"]]
-            hp = np.asarray(hp, dtype=float).reshape(1, 3)
-            hr = np.asarray(hr, dtype=float).reshape(1, 4)
-            pos = np.concatenate([pos, hp], axis=0)
-            rot = np.concatenate([rot, hr], axis=0)
-        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(rot))):
+            pos.append(np.asarray(hp, dtype=float).reshape(1, 3)[0].tolist())
+            rot.append(np.asarray(hr, dtype=float).reshape(1, 4)[0].tolist())
+        for w, x, y, z in rot:
+            if math.sqrt(w * w + x * x + y * y + z * z) < 1e-6:  # (np.linalg.norm's sum)
+                return None
+        # Each tracker's position (SteamVR's map: x, y, -z) and rotation, in message order.
+        values = []
+        for (x, y, z), e in zip(pos, world_euler_rows(rot)):
+            values += (x, y, -z)
+            values += e
+        if not all(abs(v) <= _F32_MAX for v in values):  # (all_finite_f32; NaN is not <=)
             return None
-        if np.any(np.linalg.norm(rot, axis=-1) < 1e-6):
-            return None
-        pos_u = to_unity_position(pos)
-        eul = unity_euler_deg(to_unity_world_quat(rot))
-        if not (all_finite_f32(pos_u) and all_finite_f32(eul)):
-            return None
-
-        p_rows, e_rows = pos_u.tolist(), eul.tolist()
-        msgs = []
-        for k, (a_pos, a_rot) in enumerate(self._addresses):
-            msgs.append(encode_floats(a_pos, p_rows[k]))
-            msgs.append(encode_floats(a_rot, e_rows[k]))
-        if self.send_head:
-            msgs.append(encode_floats("/tracking/trackers/head/position", p_rows[-1]))
-            msgs.append(encode_floats("/tracking/trackers/head/rotation", e_rows[-1]))
-        return encode_bundle(msgs)
+        return self._bundle(head).pack(values)

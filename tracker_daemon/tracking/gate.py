@@ -26,6 +26,7 @@ engine's answer and of the frame it sends.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,6 +39,7 @@ log = logging.getLogger(__name__)
 NOT_FINITE, NOT_A_ROTATION, OUT_OF_ROOM, TOO_FAST, OFF_BODY = (
     "not finite", "not a rotation", "out of the room", "too fast", "off the body")
 REASONS = (NOT_FINITE, NOT_A_ROTATION, OUT_OF_ROOM, TOO_FAST, OFF_BODY)
+_EYE3 = np.eye(3)
 
 
 def finite_rows(a: np.ndarray) -> np.ndarray:
@@ -83,9 +85,16 @@ class PlausibilityGate:
               device_rotations: np.ndarray | None = None) -> np.ndarray:
         """Measured sensor poses (6, 3), quaternions (6, 4), which the backend marked
         ``valid`` and, when known, the devices' own 3x3 blocks (6, 3, 3) -> (6,) believed."""
-        lim = self.limits
         p = np.asarray(positions, dtype=float)
         ok = np.asarray(valid, dtype=bool).copy()
+        if self._all_believed(t, p, rotations, ok, device_rotations):
+            # Every pose passes (nearly every frame): the same state updates as below, in a few calls.
+            self._last_p[:] = p
+            self._last_t.fill(t)
+            self._cand_since.fill(np.nan)
+            self._cand_t.fill(np.nan)
+            return ok
+        lim = self.limits
         why: list[str | None] = [None] * N_SENSORS
 
         def refuse(mask: np.ndarray, reason: str) -> None:
@@ -132,6 +141,46 @@ class PlausibilityGate:
                     log.warning("%s: a pose %s was refused and counts as lost tracking (reported once; "
                                 "every refusal is counted in the statistics, by reason)", self.names[k], _phrase(reason, lim))
         return ok
+
+    def _all_believed(self, t: float, p: np.ndarray, rotations: np.ndarray, valid: np.ndarray,
+                      device_rotations: np.ndarray | None) -> bool:
+        """True when no test below would refuse any sensor this frame: the frame of a healthy
+        setup, screened with a few whole-array calls and plain floats (the tests one by one, as
+        :meth:`check` makes them, cost ~30 numpy calls on 6-row arrays). False: let check decide."""
+        if p.shape != (N_SENSORS, 3) or not valid.all():
+            return False
+        # (The positions and blocks need no finiteness test of their own: a NaN or inf fails the room
+        # and rotation tests below.)
+        if not np.isfinite(rotations).all():
+            return False
+        lim = self.limits
+        if device_rotations is not None:
+            r = np.asarray(device_rotations, dtype=float)
+            with np.errstate(invalid="ignore", over="ignore"):  # (check itself warns, if it must)
+                rtr = np.einsum("kji,kjl->kil", r, r) - _EYE3  # (as check computes it)
+                if not (np.abs(rtr).max() <= lim.orthonormal_tol and np.linalg.det(r).min() > 0):
+                    return False
+        rows = p.tolist()
+        last_p = self._last_p.tolist()
+        last_t = self._last_t.tolist()
+        room, reach = lim.room_m, lim.body_reach_m
+        hx, hy, hz = rows[HEAD]
+        for k in range(N_SENSORS):
+            x, y, z = rows[k]
+            # (norms summed in numpy's order: the same floats as np.linalg.norm)
+            if not math.sqrt(x * x + y * y + z * z) <= room:
+                return False
+            if k != HEAD:
+                dx, dy, dz = x - hx, y - hy, z - hz
+                if math.sqrt(dx * dx + dy * dy + dz * dz) > reach:
+                    return False
+            lt = last_t[k]
+            if math.isfinite(lt):
+                lx, ly, lz = last_p[k]
+                dx, dy, dz = x - lx, y - ly, z - lz
+                if math.sqrt(dx * dx + dy * dy + dz * dz) > lim.max_speed_m_s * max(t - lt, 0.0) + lim.speed_slack_m:
+                    return False
+        return True
 
     def _speed(self, t: float, p: np.ndarray, ok: np.ndarray, refuse) -> None:
         lim = self.limits

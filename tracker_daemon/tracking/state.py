@@ -59,6 +59,7 @@ OK, HELD, LOST, MISSING, RESUMING = (TrackingStatus.OK, TrackingStatus.HELD, Tra
                                      TrackingStatus.MISSING, TrackingStatus.RESUMING)
 SHORT_NAMES = tuple(s.short_name for s in SENSORS)
 _ANCHORS = np.array(ANCHOR_INDEX)
+_ALL_OK = [OK] * N_SENSORS
 # Update order: the head first (the pelvis's anchor), then the rest.
 _ORDER = (HEAD,) + tuple(k for k in range(N_SENSORS) if k != HEAD)
 # The joints whose rotations each sensor drives directly, steadied while it is not tracking.
@@ -123,6 +124,11 @@ class TrackingState:
         self._good_rel_pos = np.zeros((6, 3))  # each joint relative to its anchor at its last good frame
         self._good_rel_rot = np.zeros((6, 4))
         self._good_rel = np.zeros(6, dtype=bool)
+        # A frame with every sensor tracking keeps the poses (and anchors') its relative ones come from,
+        # made when a loss needs them (:meth:`_good_rel_of`).
+        self._rel_lazy = np.zeros(6, dtype=bool)
+        self._snap_pos, self._snap_rot, self._snap_apos, self._snap_arot = (np.zeros((6, n)) for n in (3, 4, 3, 4))
+        self._all_tracking = False  # the last update() took the all-tracking path
         self._blend_dp = np.zeros((6, 3))  # fed - true at the moment of return
         self._blend_dq = np.zeros((6, 4))  # fed * true^-1
         self._blend_dq[:, 0] = 1.0
@@ -144,6 +150,8 @@ class TrackingState:
         self._dropouts: list[collections.deque] = [collections.deque() for _ in range(N_SENSORS)]
         self._flicker_reported = np.zeros(6, dtype=bool)
         self._steady_w = np.ones(6)  # per sensor, the low-pass weight of its limb (1: none)
+        self._steady_idle = True  # every sensor tracking and every weight 1: steady() has nothing to do
+        self._summary: tuple[tuple, dict[str, str]] | None = None  # (states, summary()) last made
 
     # -- helpers
     def _name(self, k: int) -> str:
@@ -178,7 +186,10 @@ class TrackingState:
         return self.policy == LossPolicy.FREEZE and any(s == LOST for s in self.states)
 
     def summary(self) -> dict[str, str]:
-        return {SHORT_NAMES[k]: str(s) for k, s in enumerate(self.states)}
+        key = tuple(self.states)  # (the status line asks every tick; the states rarely change)
+        if self._summary is None or self._summary[0] != key:
+            self._summary = (key, {SHORT_NAMES[k]: str(s) for k, s in enumerate(key)})
+        return dict(self._summary[1])
 
     def losses_by_sensor(self) -> dict[str, int]:
         """Loss episodes of each sensor, of any length (one dropped frame is one)."""
@@ -200,9 +211,13 @@ class TrackingState:
         (held, lost, missing, fading back in) low-passed towards ``last_local`` (the last
         good frame's), ``lost_smoothing`` per frame. When the sensor is tracking again the
         low-pass is let go over ``steady_release_frames``, not at once: its lag would jump."""
+        all_ok = all(s == OK for s in self.states)
+        if all_ok and self._steady_idle and self.lost_smoothing <= 1.0:
+            return local  # (every weight stays 1: min(1 + step, 1), step >= 0)
         tracking = np.array([s == OK for s in self.states])
         step = (1.0 - self.lost_smoothing) / max(self.steady_release_frames, 1)
         self._steady_w = np.where(tracking, np.minimum(self._steady_w + step, 1.0), self.lost_smoothing)
+        self._steady_idle = all_ok and bool(np.all(self._steady_w >= 1.0))
         if last_local is None or self.lost_smoothing >= 1.0:
             return local
         out = local
@@ -272,6 +287,47 @@ class TrackingState:
         step = quat.slerp(np.array([1.0, 0.0, 0.0, 0.0]), rel, turn / ang) if ang > 1e-9 else rel
         return p + v * min(age, self.predict_s), quat.normalize(quat.mul(step, q))
 
+    def _good_rel_of(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Sensor k relative to its anchor at the last frame both were believed."""
+        if self._rel_lazy[k]:  # the six of that frame at once, as update() made them (the same floats)
+            lazy = self._rel_lazy
+            rel_p, rel_q = self._rel(self._snap_pos, self._snap_rot, self._snap_apos, self._snap_arot)
+            self._good_rel_pos[lazy], self._good_rel_rot[lazy] = rel_p[lazy], rel_q[lazy]
+            lazy[:] = False
+        return self._good_rel_pos[k], self._good_rel_rot[k]
+
+    def _update_all_tracking(self, t: float, positions: np.ndarray,
+                             rotations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`update` when every sensor is believed and none is coming back or fading: the state that
+        :meth:`_update_each` leaves, in whole-array steps (its loop costs ~0.2 ms in numpy's call overhead)."""
+        q = np.array(rotations, dtype=float)
+        flip = np.sum(q * self._good_rot, axis=-1) < 0
+        if flip.any():
+            q[flip] *= -1.0
+        # The believed poses become the previous ones: the buffers swap (nothing else holds them).
+        self._prev_pos, self._good_pos = self._good_pos, self._prev_pos
+        self._prev_rot, self._good_rot = self._good_rot, self._prev_rot
+        self._prev_t, self._good_t = self._good_t, self._prev_t
+        self._good_pos[:] = positions
+        self._good_rot[:] = q
+        self._good_t.fill(t)
+        np.copyto(self._snap_pos, self._good_pos)
+        np.copyto(self._snap_rot, q)
+        np.take(self._good_pos, _ANCHORS, axis=0, out=self._snap_apos)
+        np.take(q, _ANCHORS, axis=0, out=self._snap_arot)
+        if not self._all_tracking:  # (after a frame like this one these flags are set already)
+            self._seen.fill(True)
+            self._rel_lazy.fill(True)
+            self._good_rel.fill(True)
+            self._announced.fill(False)
+            self._anchored.fill(False)
+            self._all_tracking = True
+        self.states[:] = _ALL_OK
+        np.copyto(self._out_pos, self._good_pos)
+        np.copyto(self._out_rot, q)
+        self._started = True
+        return self._out_pos.copy(), self._out_rot.copy()
+
     def _count_dropout(self, k: int, t: float) -> None:
         """A new loss episode of sensor k: counted; a sensor that drops out often is reported once."""
         self.losses[k] += 1
@@ -292,6 +348,15 @@ class TrackingState:
         ``valid``, and the devices' own 3x3 blocks (6, 3, 3) when known -> what to feed the
         model (copies). Rows that are not valid may hold anything."""
         ok = self.gate.check(t, positions, rotations, valid, device_rotations)
+        if ok.all() and self._blend_left.max() <= 0 and (not self._started or all(s == OK or s == RESUMING
+                                                                                     for s in self.states)):
+            return self._update_all_tracking(t, positions, rotations)
+        return self._update_each(t, positions, rotations, ok)
+
+    def _update_each(self, t: float, positions: np.ndarray, rotations: np.ndarray,
+                     ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`update` sensor by sensor, ``ok``: the gate's answer (every case: held, lost, back, fading)."""
+        self._all_tracking = False
         # What a held sensor that is back now was predicted to be at this moment (before its new pose
         # replaces the ones the prediction rests on): close to the truth, the truth is taken at once.
         returning = {int(k): self._predicted(int(k), t - self._good_t[k])
@@ -320,6 +385,7 @@ class TrackingState:
             rel_p, rel_q = self._rel(pos[both], rot[both], pos[_ANCHORS[both]], rot[_ANCHORS[both]])
             self._good_rel_pos[both], self._good_rel_rot[both] = rel_p, rel_q
             self._good_rel[both] = True
+            self._rel_lazy[both] = False
         for k in _ORDER:
             prev = prev_states[k]
             a = ANCHOR_INDEX[k]
@@ -388,7 +454,7 @@ class TrackingState:
                 if (self.follow_in_hold and self.policy == LossPolicy.FOLLOW and float(age[k]) > self.predict_s
                         and ok[a] and self._good_rel[k]):
                     if not self._anchored[k]:
-                        self._rel_pos[k], self._rel_rot[k] = self._good_rel_pos[k], self._good_rel_rot[k]
+                        self._rel_pos[k], self._rel_rot[k] = self._good_rel_of(k)
                         self._anchored[k] = True
                         tp, tq = self._abs(k, pos[a], rot[a])
                         self._start_fade(k, out_p[k].copy(), out_q[k].copy(), tp, tq)
@@ -416,7 +482,7 @@ class TrackingState:
                         # ride with the body where the device last was relative to it (not where the
                         # world-frozen pose has been left behind), faded in from the held pose
                         if self._good_rel[k]:
-                            self._rel_pos[k], self._rel_rot[k] = self._good_rel_pos[k], self._good_rel_rot[k]
+                            self._rel_pos[k], self._rel_rot[k] = self._good_rel_of(k)
                         else:
                             self._rel_pos[k], self._rel_rot[k] = self._rel(out_p[k], out_q[k], pos[a], rot[a])
                         self._anchored[k] = True
