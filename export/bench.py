@@ -15,7 +15,11 @@ What is timed (one real-time step: one 64-frame window in, the current frame's b
 * ``onnxruntime_full_window`` - the tick graph without the last-frame trimming (every layer
   on all frames), to measure what the trimming buys;
 * ``engine_infer`` - ``OnnxPoseEngine.infer`` end to end (the graph and the hemisphere
-  alignment around it).
+  alignment around it; ``infer_reach`` with every weight 1 when the graph has the reach step);
+* with the reach step in the tick graph (``export/reach_graph.py``): ``onnxruntime_no_reach``,
+  the same tick graph exported without it, and ``numpy_reach``, the numpy step
+  (``ReachStep.solve``, what the daemon runs otherwise) on the graph's network pose: what the
+  reach costs in the graph and out of it.
 
 The variants run interleaved in rounds, so that a busy machine slows all alike.
 Multiply-adds are counted on the ONNX graphs (Conv / MatMul / Gemm shapes) and set
@@ -42,6 +46,7 @@ from model.data import DEFAULT_DATA
 from tracker_daemon.engines import metadata as mm
 from tracker_daemon.engines import shift_ensemble
 from tracker_daemon.engines.onnx_engine import OnnxPoseEngine, session_options
+from tracker_daemon.engines.reach import ReachStep
 from tracker_daemon.files.atomic import write_atomic
 from tracker_daemon.kinematics import fk, quat
 from tracker_daemon.kinematics.skeleton import PARENTS, REFERENCE_OFFSETS, SPARSE_JOINTS
@@ -85,17 +90,20 @@ def count_macs(path: str | Path) -> dict:
     from onnx import numpy_helper, shape_inference
 
     m = shape_inference.infer_shapes(onnx.load(str(path)))
-    g = m.graph
+    graphs = _graphs(m.graph)  # the graph and its subgraphs (the reach step's If)
+    nodes = [n for g in graphs for n in g.node]
     shapes: dict[str, list] = {}
-    for vi in list(g.value_info) + list(g.input) + list(g.output):
-        dims = [d.dim_value if d.HasField("dim_value") else 1 for d in vi.type.tensor_type.shape.dim]
-        shapes[vi.name] = dims
-    inits = {t.name: numpy_helper.to_array(t) for t in g.initializer}
+    inits = {}
+    for g in graphs:
+        for vi in list(g.value_info) + list(g.input) + list(g.output):
+            dims = [d.dim_value if d.HasField("dim_value") else 1 for d in vi.type.tensor_type.shape.dim]
+            shapes[vi.name] = dims
+        inits.update({t.name: numpy_helper.to_array(t) for t in g.initializer})
     for k, v in inits.items():
         shapes[k] = list(v.shape)
     by_op: dict[str, int] = {}
     dense = nonzero = 0
-    for n in g.node:
+    for n in nodes:
         macs = nz = 0
         if n.op_type == "Conv":
             w = shapes.get(n.input[1])
@@ -123,7 +131,19 @@ def count_macs(path: str | Path) -> dict:
             by_op[n.op_type] = by_op.get(n.op_type, 0) + macs
             dense += macs
             nonzero += nz
-    return {"dense": dense, "nonzero": nonzero, "by_op": by_op, "nodes": len(g.node)}
+    return {"dense": dense, "nonzero": nonzero, "by_op": by_op, "nodes": len(nodes)}
+
+
+def _graphs(graph) -> list:
+    """``graph`` and every subgraph in it (If branches), depth first."""
+    import onnx
+
+    out = [graph]
+    for n in graph.node:
+        for a in n.attribute:
+            if a.type == onnx.AttributeProto.GRAPH:
+                out.extend(_graphs(a.g))
+    return out
 
 
 def matmul_rate(n: int = 512, iterations: int = 20) -> float:
@@ -209,9 +229,15 @@ def run_bench(checkpoint, realtime_path: str | Path, static_path: str | Path, *,
     def session(path):
         return ort.InferenceSession(str(path), session_options(1), providers=["CPUExecutionProvider"])
 
+    reach = engine.reach_settings is not None
+    ones = np.ones(len(SPARSE_JOINTS))
+
     def tick_fn(s):
+        feed = {k: v for k, v in base_feed.items() if k != mm.IN_REACH_WEIGHT}
+        if mm.IN_REACH_WEIGHT in {x.name for x in s.get_inputs()}:
+            feed[mm.IN_REACH_WEIGHT] = ones  # every sensor on target (the graph's cost does not depend on it)
+
         def f(i):
-            feed = dict(base_feed)
             feed[mm.IN_WINDOW_POS] = sp[i]
             feed[mm.IN_WINDOW_ROT] = sr[i]
             return s.run([mm.OUT_LOCAL], feed)[0]
@@ -220,7 +246,7 @@ def run_bench(checkpoint, realtime_path: str | Path, static_path: str | Path, *,
 
     net_path = export_network(loaded, Path(work.name) / "network.onnx", phases=K, dynamic_batch=False)
     net = session(net_path)
-    net_feed = {k: v for k, v in base_feed.items() if k != mm.IN_OFFSETS}
+    net_feed = {k: v for k, v in base_feed.items() if k not in (mm.IN_OFFSETS, mm.IN_REACH_WEIGHT)}
     net_feed[mm.IN_OFFSETS] = np.repeat(base_feed[mm.IN_OFFSETS], K, axis=0)
 
     def network(i):
@@ -233,13 +259,22 @@ def run_bench(checkpoint, realtime_path: str | Path, static_path: str | Path, *,
     }
     full_path = None
     if full_window:
-        res = export_model(loaded, work.name, last_only=False, verify=False,
+        res = export_model(loaded, work.name, last_only=False, verify=False, phases=K, reach=reach,
                            realtime_name="full_window.onnx", static_name="full_window_static.onnx")
         full_path = res.realtime
         variants["onnxruntime_full_window"] = tick_fn(session(full_path))
     n_eng = engine_iterations if engine_iterations is not None else max(iterations // 4, 50)
-    variants["engine_infer"] = lambda i: engine.infer(sp[i], sr[i])
-    counts = {k: (n_eng if k == "engine_infer" else iterations) for k in variants}
+    if reach:
+        res = export_model(loaded, work.name, verify=False, phases=K, reach=False,
+                           realtime_name="no_reach.onnx", static_name="no_reach_static.onnx")
+        variants["onnxruntime_no_reach"] = tick_fn(session(res.realtime))
+        step = ReachStep(np.asarray(offsets, dtype=float))
+        nets = [engine.infer(sp[i], sr[i]) for i in range(len(sp))]
+        variants["numpy_reach"] = lambda i: step.solve(nets[i], sp[i][-1, 0], sp[i][-1], sr[i][-1], ones)
+        variants["engine_infer"] = lambda i: engine.infer_reach(sp[i], sr[i], ones)
+    else:
+        variants["engine_infer"] = lambda i: engine.infer(sp[i], sr[i])
+    counts = {k: (n_eng if k in ("engine_infer", "numpy_reach") else iterations) for k in variants}
 
     # parity on the bench inputs, while we have everything at hand: each phase's estimate of the tick
     # graph (its own preparation of the windows) and of the network alone vs torch eager
@@ -274,6 +309,9 @@ def run_bench(checkpoint, realtime_path: str | Path, static_path: str | Path, *,
         st_times.append(time.perf_counter() - t0)
     out["static_encoder_set_skeleton"] = _stats(st_times)
     out["tick_math_in_graph_p50_ms"] = round(out["onnxruntime"]["p50_ms"] - out["onnxruntime_network"]["p50_ms"], 4)
+    out["reach_in_graph"] = reach
+    if reach:
+        out["reach_in_graph_p50_ms"] = round(out["onnxruntime"]["p50_ms"] - out["onnxruntime_no_reach"]["p50_ms"], 4)
     out["ratio_p50"] = round(out["torch_eager"]["p50_ms"] / out["onnxruntime"]["p50_ms"], 2)
     out["ratio_p99"] = round(out["torch_eager"]["p99_ms"] / out["onnxruntime"]["p99_ms"], 2)
     if full_window:
@@ -307,6 +345,8 @@ def format_table(res: dict) -> str:
     rows = [("torch eager (1 thread)", "torch_eager"), ("onnxruntime, tick graph", "onnxruntime"),
             ("onnxruntime, the network alone", "onnxruntime_network"),
             ("onnxruntime, full-window tick graph", "onnxruntime_full_window"),
+            ("onnxruntime, tick graph without reach", "onnxruntime_no_reach"),
+            ("numpy reach step (ReachStep.solve)", "numpy_reach"),
             ("engine.infer (the tick graph + ~0)", "engine_infer")]
     lines = [f"{'variant':34s} {'p50 ms':>8s} {'p99 ms':>8s} {'mean ms':>8s}"]
     for label, k in rows:
@@ -320,6 +360,9 @@ def format_table(res: dict) -> str:
                  f"static encoder (set_skeleton) p50 {res['static_encoder_set_skeleton']['p50_ms']:.3f} ms")
     lines.append(f"ratio torch/ort p50 {res['ratio_p50']:.2f}x, p99 {res['ratio_p99']:.2f}x; the tick's math "
                  f"around the network costs {res['tick_math_in_graph_p50_ms']:.3f} ms in the graph")
+    if res.get("reach_in_graph"):
+        lines.append(f"the reach step costs {res['reach_in_graph_p50_ms']:.3f} ms in the graph at p50, "
+                     f"{res['numpy_reach']['p50_ms']:.3f} ms in numpy")
     m = res["macs"]["realtime"]
     lines.append(f"tick graph: {m['dense'] / 1e6:.2f} M MACs dense ({m['nonzero'] / 1e6:.2f} M non-zero), "
                  f"{m['nodes']} nodes; achieved {res['achieved_gmac_s']:.2f} GMAC/s vs "

@@ -1,12 +1,13 @@
 """``sparseposer-export``: a trained checkpoint -> the ONNX files the daemon runs (and a benchmark).
 
     sparseposer-export [--checkpoint model/default/checkpoint.pt] [--out model/default/]
-                       [--dynamic-batch] [--bench] [--json OUT] [--iterations N]
+                       [--dynamic-batch] [--no-reach] [--bench] [--json OUT] [--iterations N]
 
 Writes ``sparseposer.onnx`` (the tick graph: a 64-frame window of the six sparse joints'
 world transforms in, the current frame's local rotations out, with the K shift-ensemble
 phase windows, K = ``--phases`` or the checkpoint's ``inference_phases``, prepared and
-blended inside) and ``sparseposer_static.onnx`` (static encoder, once per calibration),
+blended inside, then the reach step unless ``--no-reach``) and ``sparseposer_static.onnx``
+(static encoder, once per calibration),
 plus ``sparseposer_batch.onnx`` (the network alone, dynamic batch, offline) with
 ``--dynamic-batch``; checks them against torch eager before replacing anything.
 ``--bench`` then times torch eager vs onnxruntime per frame, single-threaded, side by side.
@@ -40,6 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--phases", type=int, default=None,
                     help="shift-ensemble phases of the tick graph (default: the checkpoint's; 1: the paper's "
                          "plain inference)")
+    ap.add_argument("--no-reach", action="store_true",
+                    help="leave the reach step out of the tick graph (the daemon then runs it in numpy)")
     ap.add_argument("--bench", action="store_true", help="benchmark torch eager vs onnxruntime afterwards")
     ap.add_argument("--json", default=None, help="write the benchmark result here (JSON)")
     ap.add_argument("--iterations", type=int, default=2000, help="timed iterations per variant (default 2000)")
@@ -74,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_export:
         try:
             res = export_model(loaded, out, dynamic_batch=args.dynamic_batch, opset=args.opset or DEFAULT_OPSET,
-                               last_only=not args.full_window, phases=args.phases)
+                               last_only=not args.full_window, phases=args.phases, reach=not args.no_reach)
         except (RuntimeError, ValueError) as e:
             print(f"sparseposer-export: {e}", file=sys.stderr)
             return 1

@@ -40,8 +40,9 @@ def weights_digest(state_dicts) -> str:
 
 
 def metadata_for(loaded, graph: str, *, batch: str = "1", static_graph: str = "", static_outputs=(),
-                 opset: int = 0, producer: str = "", phases: int = 1) -> ModelMetadata:
-    """The metadata of one exported graph of a :class:`model.checkpoint.Loaded`."""
+                 opset: int = 0, producer: str = "", phases: int = 1, reach: dict | None = None) -> ModelMetadata:
+    """The metadata of one exported graph of a :class:`model.checkpoint.Loaded`; ``reach``: the
+    reach step's settings when the tick graph carries it."""
     norm = {k: np.asarray(v) for k, v in loaded.norm.as_dict().items()}
     digest = weights_digest([loaded.generator.state_dict(), loaded.ik.state_dict(), norm])
     return ModelMetadata(
@@ -62,6 +63,7 @@ def metadata_for(loaded, graph: str, *, batch: str = "1", static_graph: str = ""
         opset=int(opset),
         producer=producer,
         phases=int(phases),
+        reach=dict(reach or {}),
         config=loaded.config.to_dict(),
     )
 

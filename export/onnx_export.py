@@ -26,11 +26,13 @@ from export.metadata import (
     write_metadata,
 )
 from export.parity import synthetic_world_windows, verify_parity
+from export.reach_graph import ReachGraph
 from export.reference import prepare
 from export.tick_graph import TickGraph
 from model.checkpoint import Loaded, load_checkpoint
 from model.generator import DQ
 from tracker_daemon.engines import metadata as mm
+from tracker_daemon.engines.reach import ReachStep
 from tracker_daemon.files.atomic import write_atomic
 from tracker_daemon.kinematics.skeleton import N_JOINTS, REFERENCE_OFFSETS
 
@@ -110,10 +112,11 @@ def export_model(checkpoint: str | Path | Loaded, out_dir: str | Path, *, dynami
                  opset: int = DEFAULT_OPSET, last_only: bool = True, realtime_name: str = mm.REALTIME_FILE,
                  static_name: str = mm.STATIC_FILE, batch_name: str = mm.BATCH_FILE,
                  ort_optimize: bool = True, verify: bool = True, layout: str = "time_major",
-                 phases: int | None = None) -> ExportResult:
+                 phases: int | None = None, reach: bool = True) -> ExportResult:
     """``phases``: shift-ensemble phases of the tick graph (default: the checkpoint's
     ``inference_phases``). ``dynamic_batch``: also the network alone, batch symbolic, in
-    groups of K windows of one moment (offline use)."""
+    groups of K windows of one moment (offline use). ``reach``: the reach step in the tick
+    graph (``export/reach_graph.py``, with ``ReachStep``'s default settings)."""
     loaded = checkpoint if isinstance(checkpoint, Loaded) else load_checkpoint(checkpoint)
     prepare(loaded)
     out_dir = Path(out_dir)
@@ -124,7 +127,8 @@ def export_model(checkpoint: str | Path | Loaded, out_dir: str | Path, *, dynami
     static = StaticGraph(loaded.generator, loaded.norm).eval()
     network = RealtimeGraph(loaded.generator, loaded.ik, loaded.norm, last_only=last_only, layout=layout,
                             phases=K).eval()
-    tick = TickGraph(network).eval()
+    settings = reach_settings() if reach else {}
+    tick = TickGraph(network, ReachGraph(**settings) if reach else None).eval()
     _, _, offsets = _example_inputs(cfg, batch=1)
     one = offsets[:1].contiguous()  # one skeleton: the static encoder runs once per calibration
     with torch.no_grad():
@@ -136,10 +140,13 @@ def export_model(checkpoint: str | Path | Loaded, out_dir: str | Path, *, dynami
                                                       producer=producer, phases=K), out_dir / static_name, ort_optimize)
     wp, wr, _ = synthetic_world_windows(cfg.window, n=1)
     window = (torch.as_tensor(wp[0], dtype=torch.float64), torch.as_tensor(wr[0], dtype=torch.float64))
-    rt_proto = _to_onnx(tick, (*window, one, *feats), [mm.IN_WINDOW_POS, mm.IN_WINDOW_ROT, mm.IN_OFFSETS] + s_names,
-                        list(mm.TICK_OUTPUTS), opset)
+    inputs, names, outputs = (*window, one), [mm.IN_WINDOW_POS, mm.IN_WINDOW_ROT, mm.IN_OFFSETS], mm.TICK_OUTPUTS
+    if reach:
+        inputs, names, outputs = (*inputs, torch.full((6,), 0.5, dtype=torch.float64)), names + [mm.IN_REACH_WEIGHT], \
+            mm.REACH_TICK_OUTPUTS
+    rt_proto = _to_onnx(tick, (*inputs, *feats), names + s_names, list(outputs), opset)
     rt_meta = metadata_for(loaded, GRAPH_REALTIME, static_graph=static_name, static_outputs=s_names, opset=opset,
-                           producer=producer, phases=K)
+                           producer=producer, phases=K, reach=settings)
     rt_path = finalize(rt_proto, rt_meta, out_dir / realtime_name, ort_optimize)
     res = ExportResult(rt_path, static_path, opset=opset, files=[static_path, rt_path])
     if dynamic_batch:
@@ -150,6 +157,12 @@ def export_model(checkpoint: str | Path | Loaded, out_dir: str | Path, *, dynami
         res.parity = verify_parity(loaded, res.realtime, res.static, res.batch, K)
     log.info("exported %s", ", ".join(str(p) for p in res.files))
     return res
+
+
+def reach_settings() -> dict:
+    """The settings the tick graph's reach solves with: the numpy step's defaults (the daemon
+    builds ``ReachStep(offsets)``; it hands the solve to the graph only when they agree)."""
+    return ReachStep(REFERENCE_OFFSETS).settings()
 
 
 def export_network(loaded: Loaded, path: str | Path, *, phases: int, dynamic_batch: bool = True,

@@ -3,7 +3,8 @@
 ``export_model`` runs :func:`verify_parity` before it reports success; windows come from
 :func:`synthetic_world_windows` (smooth random motion of the reference skeleton, no mocap
 needed). The tick graph is held against numpy's preparation of the phase windows
-(``shift_ensemble.phase_inputs``), torch eager on them and numpy's blend.
+(``shift_ensemble.phase_inputs``), torch eager on them and numpy's blend, and its reach step
+(when it has one) against the numpy step (``ReachStep.solve``) on the graph's own network pose.
 """
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from export.reference import EagerReference
 from model.checkpoint import Loaded
 from tracker_daemon.engines import metadata as mm
 from tracker_daemon.engines import shift_ensemble
+from tracker_daemon.engines.reach import ReachStep
 from tracker_daemon.kinematics import dualquat, fk, quat
 from tracker_daemon.kinematics.skeleton import (
     N_JOINTS,
@@ -24,6 +26,8 @@ from tracker_daemon.kinematics.skeleton import (
 )
 
 TOLERANCE = 1e-4  # max abs DQ error, onnxruntime vs torch eager
+REACH_TOLERANCE_MM = 1.0  # the graph's reach vs the numpy step: joint positions
+REACH_TOLERANCE_DEG = 0.05  # and local rotations
 
 
 def synthetic_world_windows(window: int, n: int = 4, seed: int = 0):
@@ -63,7 +67,8 @@ def verify_parity(loaded: Loaded, realtime: Path, static: Path, batch: Path | No
     """onnxruntime vs torch eager on synthetic windows: the max abs DQ error of the tick graph
     (its blend, and each phase's estimate; ``realtime_input``: its prepared network input
     against numpy's) and of the dynamic-batch network graph, when given; raises when a DQ
-    error exceeds 1e-4."""
+    error exceeds 1e-4. A tick graph with the reach step: ``reach_mm`` / ``reach_deg``, its
+    worst joint position and local rotation against the numpy step (raises past 1 mm / 0.05 deg)."""
     K = phases
     pos, rot, offs = synthetic_world_windows(loaded.config.window, n=4)
     ref = EagerReference(loaded, K)
@@ -77,10 +82,13 @@ def verify_parity(loaded: Loaded, realtime: Path, static: Path, batch: Path | No
     names = [o.name for o in st.get_outputs()]
     out: dict[str, float] = {}
     s = _session(realtime)
+    reach = mm.IN_REACH_WEIGHT in {i.name for i in s.get_inputs()}
     err = err_phase = err_in = 0.0
     for i in range(len(pos)):
         feed = {mm.IN_WINDOW_POS: pos[i], mm.IN_WINDOW_ROT: rot[i], mm.IN_OFFSETS: offs[None],
                 **dict(zip(names, feats))}
+        if reach:
+            feed[mm.IN_REACH_WEIGHT] = np.zeros(6)
         dq, est, qs = s.run([mm.OUT_DQ, mm.OUT_PHASE_DQ, mm.OUT_Q_SPARSE], feed)
         w = want[i * K : (i + 1) * K]
         blended = shift_ensemble.blend(w.astype(float)) if K > 1 else w[0]
@@ -88,6 +96,7 @@ def verify_parity(loaded: Loaded, realtime: Path, static: Path, batch: Path | No
         err_phase = max(err_phase, float(np.abs(est - w).max()))
         err_in = max(err_in, float(np.abs(qs - prepared[i][0]).max()))
     out["realtime"], out["realtime_phases"], out["realtime_input"] = err, err_phase, err_in
+    reach_err = reach_parity(s, pos, rot, offs, feats, names) if reach else {}
     if batch is not None:
         b = _session(batch)
         B = len(q)
@@ -98,4 +107,41 @@ def verify_parity(loaded: Loaded, realtime: Path, static: Path, batch: Path | No
         if not e <= TOLERANCE:
             path = batch if label == "batch" else realtime
             raise RuntimeError(f"{Path(path).name}: onnxruntime vs torch eager max abs {label} error {e:.3g} > 1e-4")
+    if reach_err and not (reach_err["reach_mm"] <= REACH_TOLERANCE_MM and reach_err["reach_deg"] <= REACH_TOLERANCE_DEG):
+        raise RuntimeError(f"{Path(realtime).name}: the graph's reach step vs the numpy one: {reach_err['reach_mm']:.3g} mm, "
+                           f"{reach_err['reach_deg']:.3g} deg (more than {REACH_TOLERANCE_MM} mm / {REACH_TOLERANCE_DEG} deg)")
+    out.update(reach_err)
     return out
+
+
+def reach_parity(session, pos: np.ndarray, rot: np.ndarray, offsets: np.ndarray, feats, names,
+                 weights=(1.0, 0.4, None)) -> dict[str, float]:
+    """The tick graph's reach (``local_rotations``) against ``ReachStep.solve`` on the graph's own
+    ``network_local_rotations``, the targets the window's last frame: the worst joint position
+    (mm, FK with ``offsets``) and local rotation (deg) over the windows and the weights (each a
+    constant for all sensors, None: random per sensor); weights 0 must give the network's pose
+    bit for bit (raises otherwise)."""
+    rng = np.random.default_rng(0)
+    step = ReachStep(np.asarray(offsets, dtype=float))
+    o = np.asarray(offsets, dtype=float)
+    worst_mm = worst_deg = 0.0
+    for i in range(len(pos)):
+        feed = {mm.IN_WINDOW_POS: pos[i], mm.IN_WINDOW_ROT: rot[i], mm.IN_OFFSETS: np.asarray(offsets, np.float32)[None],
+                **dict(zip(names, feats))}
+        for w in (0.0, *weights):
+            wv = rng.uniform(0.0, 1.0, 6) if w is None else np.full(6, w)
+            feed[mm.IN_REACH_WEIGHT] = wv
+            got, net = session.run([mm.OUT_LOCAL, mm.OUT_NETWORK_LOCAL], feed)
+            if w == 0.0:
+                if not np.array_equal(got, net):
+                    raise RuntimeError("reach weights 0 do not give the network's pose bit for bit")
+                continue
+            net = quat.normalize(net.astype(float))
+            want = step.solve(net, pos[i][-1, 0], pos[i][-1], rot[i][-1], wv)
+            got = quat.normalize(got.astype(float))
+            root = pos[i][-1, 0]
+            pg = fk.forward_kinematics(got, root, o, PARENTS)[0]
+            pw = fk.forward_kinematics(want, root, o, PARENTS)[0]
+            worst_mm = max(worst_mm, float(np.linalg.norm(pg - pw, axis=-1).max()) * 1000.0)
+            worst_deg = max(worst_deg, float(np.degrees(quat.angle_between(got, want)).max()))
+    return {"reach_mm": worst_mm, "reach_deg": worst_deg}

@@ -12,7 +12,10 @@ one ``session.run`` per tick and nothing else of note:
 * the network and the learned IK on the K windows (float32);
 * back (:class:`BlendBack`): the K estimates blended as dual quaternions
   (``shift_ensemble.blend``) and turned into local rotations
-  (``dualquat.local_from_root_space``).
+  (``dualquat.local_from_root_space``);
+* optionally the reach step (``export/reach_graph.py``, the twin of
+  ``tracker_daemon/engines/reach.py``): the hands, feet and head on the window's last frame's
+  sensor joints, with the per-sensor weights the daemon eases (input ``reach_weight``).
 
 Constant gathers and 0/1 matrices stand for the numpy indexing: the window sign
 convention's backward product of flips is a count of flips (a MatMul with a constant
@@ -215,20 +218,30 @@ class TickGraph(nn.Module):
     """window_pos (W, 6, 3), window_rot (W, 6, 4) float64, offsets (1, J, 3) and the static
     terms -> local_rotations (J, 4), dq (J, 8) (the blend), phase_dq and generator_dq
     (K, J, 8) (each phase's estimate after / before the learned IK), q_sparse (K, W, 6, 8)
-    and displacement (K, W, 3) (the network's input, float32)."""
+    and displacement (K, W, 3) (the network's input, float32).
 
-    def __init__(self, network: RealtimeGraph) -> None:
+    With ``reach`` (a :class:`export.reach_graph.ReachGraph`): one more input after the offsets,
+    reach_weight (6,) float64, and one more output, network_local_rotations (J, 4), the rotations
+    before the reach; local_rotations is the reached pose, on the targets of the window's last
+    frame (what the daemon fed: window_pos[-1], window_rot[-1], the root at window_pos[-1, 0])."""
+
+    def __init__(self, network: RealtimeGraph, reach: nn.Module | None = None) -> None:
         super().__init__()
         self.network = network
         self.phases = network.phases
         self.front = PhaseFront(network.window, network.phases)
         self.back = BlendBack(network.phases)
+        self.reach = reach
 
     def forward(self, window_pos: torch.Tensor, window_rot: torch.Tensor, offsets: torch.Tensor,
-                *static: torch.Tensor):
+                *rest: torch.Tensor):
+        weight, static = (rest[0], rest[1:]) if self.reach is not None else (None, rest)
         q, d = self.front(window_pos, window_rot)
         q, d = q.to(torch.float32), d.to(torch.float32)
         offs = offsets.expand(self.phases, -1, -1)
         est, gen = self.network(q, d, offs, *static)
         dq, local = self.back(est)
-        return local, dq, est, gen, q, d
+        if self.reach is None:
+            return local, dq, est, gen, q, d
+        reached = self.reach(local, window_pos[-1], window_rot[-1], offsets[0], weight).to(torch.float32)
+        return reached, dq, est, gen, q, d, local

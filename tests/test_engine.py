@@ -100,6 +100,14 @@ def test_refuses_a_static_graph_from_another_export(onnx_model, tmp_path):
     assert msg == "sparseposer_static.onnx: metadata field 'graph' expected 'realtime', found 'static_encoder'"
 
 
+def test_refuses_a_reach_field_that_does_not_match_the_graph(onnx_model, tmp_path):
+    """Metadata 'reach' and the graph's reach_weight input go together (a file edited or mixed up)."""
+    has_reach = bool(OnnxPoseEngine(onnx_model["dir"]).reach_settings)
+    settings = {"legs": True, "head_passes": 3, "twist_share": 0.5}
+    msg = _refusal(_copy_with(onnx_model, tmp_path, reach={} if has_reach else settings))
+    assert "reach" in msg
+
+
 def test_missing_and_broken_files(tmp_path):
     with pytest.raises(EngineError, match="no model file there"):
         OnnxPoseEngine(tmp_path)

@@ -255,6 +255,12 @@ def test_metadata_round_trip(onnx_model, loaded):
     assert mm.ModelMetadata.from_props(rt.to_props(), "x") == rt
 
 
+def _count_nodes(graph) -> int:
+    """Nodes of a graph, those of its subgraphs (an If's branches) included."""
+    return sum(1 + sum(_count_nodes(a.g) for a in n.attribute if a.type == onnx.AttributeProto.GRAPH)
+               for n in graph.node)
+
+
 def test_files_pass_the_checker_and_are_self_contained(onnx_model):
     d = Path(onnx_model["dir"])
     for name in (mm.REALTIME_FILE, mm.STATIC_FILE):
@@ -266,10 +272,13 @@ def test_files_pass_the_checker_and_are_self_contained(onnx_model):
         ops = {n.op_type for n in m.graph.node}
         assert not ops & {"Dropout", "RandomNormal", "RandomUniform"}
     rt, net = onnx.load(str(d / mm.REALTIME_FILE)), onnx.load(str(d / mm.BATCH_FILE))
+    reach = bool(read_metadata(d / mm.REALTIME_FILE).reach)
     assert len(net.graph.node) < 250  # a compact network: the IK is vectorised, not unrolled per joint
-    assert len(rt.graph.node) < len(net.graph.node) + 120  # the tick's math around it: few nodes
+    # the tick's math around it: few nodes; the reach step (an If: its head CCD unrolled, 3 passes x 3 joints): < 850
+    assert _count_nodes(rt.graph) < len(net.graph.node) + 120 + (850 if reach else 0)
+    assert reach == any(n.op_type == "If" for n in rt.graph.node)  # every weight 0: the solve skipped
     assert [i.name for i in rt.graph.input][:3] == [mm.IN_WINDOW_POS, mm.IN_WINDOW_ROT, mm.IN_OFFSETS]
-    assert [o.name for o in rt.graph.output] == list(mm.TICK_OUTPUTS)
+    assert [o.name for o in rt.graph.output] == list(mm.REACH_TICK_OUTPUTS if reach else mm.TICK_OUTPUTS)
     assert [i.name for i in net.graph.input][:3] == [mm.IN_Q_SPARSE, mm.IN_DISPLACEMENT, mm.IN_OFFSETS]
     assert [o.name for o in net.graph.output] == [mm.OUT_DQ, mm.OUT_GENERATOR_DQ]
 
@@ -287,12 +296,14 @@ def test_mac_count_sees_the_last_frame_trimming(onnx_model, loaded):
 
 
 def test_plain_inference_export_runs_the_papers_method(loaded, walk_file, tmp_path):
-    """``sparseposer-export --phases 1``: the tick graph of the paper's plain inference (one window, no
-    extrapolated frames, no blend) equals torch real-time inference with one phase (model/inference.py)."""
-    res = export_model(loaded, tmp_path, phases=1)
-    assert res.parity["realtime"] <= 1e-4
+    """``sparseposer-export --phases 1 --no-reach``: the tick graph of the paper's plain inference (one window,
+    no extrapolated frames, no blend, no reach step) equals torch real-time inference with one phase
+    (model/inference.py)."""
+    res = export_model(loaded, tmp_path, phases=1, reach=False)
+    assert res.parity["realtime"] <= 1e-4 and "reach_mm" not in res.parity
     eng = OnnxPoseEngine(tmp_path)
     assert eng.phases == 1 and read_metadata(res.realtime).phases == 1
+    assert eng.reach_settings is None and read_metadata(res.realtime).reach == {}  # the daemon: numpy's reach
     rec = Reconstructor(loaded, phases=1)
     worst_mm = 0.0
     for sp, sr, offsets, root in _windows([walk_file], eng.window, per_file=6):
@@ -332,5 +343,10 @@ def test_cli_bench_writes_the_json(onnx_model, loaded, tmp_path):
     assert res["macs"]["realtime"]["dense"] < res["macs"]["full_window"]["dense"]
     assert res["matmul_floor_gmac_s"] > 0 and res["achieved_gmac_s"] > 0
     assert res["parity_max_abs_dq"] <= 1e-4
+    if res["reach_in_graph"]:  # the reach's cost, in the graph and in numpy
+        for k in ("onnxruntime_no_reach", "numpy_reach"):
+            assert res[k]["p50_ms"] > 0
+        assert res["reach_in_graph_p50_ms"] == pytest.approx(
+            res["onnxruntime"]["p50_ms"] - res["onnxruntime_no_reach"]["p50_ms"], abs=1e-3)
     assert res["machine"]["cores"] >= 1
     assert "ratio torch/ort p50" in r.stdout

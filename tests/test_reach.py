@@ -110,3 +110,55 @@ def test_the_head_easing_out_keeps_the_tracked_hands_on_their_controllers():
         pos, _ = forward_kinematics_frame(out, ROOT, REFERENCE_OFFSETS)
         for k, j in ((4, J["LeftHand"]), (5, J["RightHand"])):
             assert np.linalg.norm(pos[j] - tp[k]) < 1e-6, (i, j)
+
+
+def _twist_deg(q: np.ndarray, bone: np.ndarray) -> float:
+    axis = bone / np.linalg.norm(bone)
+    half = np.arctan2(float(np.dot(q[1:], axis)), float(q[0]))
+    return float(np.degrees(2 * half + (np.pi * 2 if half < -np.pi / 2 else 0) - (np.pi * 2 if half > np.pi / 2 else 0)))
+
+
+def test_the_forearm_takes_its_share_of_the_hands_twist_and_the_hand_stays_on_its_controller():
+    net = _pose(3)
+    tp, tq = _targets(net, 0.05, 4)
+    hand = J["LeftHand"]
+    k = list(SPARSE_JOINTS).index(hand)
+    # the controller rolled 80 degrees about the forearm: a wrist twisted that far would wrap
+    pos0, rot0 = forward_kinematics_frame(net, ROOT, REFERENCE_OFFSETS)
+    axis_world = quat.rotate(rot0[J["LeftLowerArm"]], REFERENCE_OFFSETS[hand])
+    tq[k] = quat.normalize(quat.mul(quat.from_axis_angle(axis_world / np.linalg.norm(axis_world),
+                                                         np.radians(80.0)), tq[k]))
+    tracking = np.ones(6, dtype=bool)
+    at_wrist = ReachStep(REFERENCE_OFFSETS, twist_share=0.0).apply(net, ROOT, tp, tq, tracking)
+    shared = ReachStep(REFERENCE_OFFSETS).apply(net, ROOT, tp, tq, tracking)
+    bone = REFERENCE_OFFSETS[hand]
+    wrist_all = _twist_deg(at_wrist[hand], bone)
+    assert abs(wrist_all) > 60.0  # the test's premise: most of the roll is at the wrist without sharing
+    assert abs(_twist_deg(shared[hand], bone) - 0.5 * wrist_all) < 0.5
+    # the forearm turned about its own axis by the other half
+    turn = quat.mul(quat.conj(at_wrist[J["LeftLowerArm"]]), shared[J["LeftLowerArm"]])
+    assert abs(_twist_deg(turn, bone) - 0.5 * wrist_all) < 0.5
+    assert np.degrees(quat.angle(turn)) < 0.5 * abs(wrist_all) + 0.5  # a pure twist, no swing
+    for out in (at_wrist, shared):
+        pos, rot = forward_kinematics_frame(out, ROOT, REFERENCE_OFFSETS)
+        assert np.linalg.norm(pos[hand] - tp[k]) < 1e-6
+        assert np.degrees(quat.angle_between(rot[hand], tq[k])) < 1e-4
+    pos_a, _ = forward_kinematics_frame(at_wrist, ROOT, REFERENCE_OFFSETS)
+    pos_s, _ = forward_kinematics_frame(shared, ROOT, REFERENCE_OFFSETS)
+    np.testing.assert_allclose(pos_s, pos_a, atol=1e-9)  # the elbow and every joint where they were
+
+
+def test_apply_is_the_weights_update_then_the_solve():
+    """The daemon keeps the easing (update) and hands the solve to an engine's graph when it has one."""
+    net = _pose(9)
+    tp, tq = _targets(net, 0.1, 10)
+    a, b = ReachStep(REFERENCE_OFFSETS, ease_frames=4), ReachStep(REFERENCE_OFFSETS, ease_frames=4)
+    tracking = np.ones(6, dtype=bool)
+    for i in range(8):
+        tracking[4] = not (2 <= i < 5)
+        want = a.apply(net, ROOT, tp, tq, tracking)
+        w = b.update(tracking)
+        np.testing.assert_array_equal(w, a.weight)
+        np.testing.assert_array_equal(b.solve(net, ROOT, tp, tq, w), want)
+    assert b.solve(net, ROOT, tp, tq, np.zeros(6)) is net  # nothing to do: the network's pose itself
+    assert a.settings() == {"legs": True, "head_passes": 3, "twist_share": 0.5}

@@ -17,6 +17,7 @@ Scheduling: :mod:`tracker_daemon.pacer`.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -30,7 +31,7 @@ from tracker_daemon.engines.base import PoseEngine
 from tracker_daemon.engines.reach import ReachStep
 from tracker_daemon.kinematics.fk import forward_kinematics_frame
 from tracker_daemon.kinematics.skeleton import JOINT_NAMES, SPARSE_JOINTS
-from tracker_daemon.outputs.base import BodyFrame, Output
+from tracker_daemon.outputs.base import BodyFrame, Output, all_finite
 from tracker_daemon.outputs.bvh_recorder import BVHRecorder
 from tracker_daemon.pacer import Pacer, WindowsTimer
 from tracker_daemon.stats import TickStats
@@ -62,23 +63,30 @@ class StatusSink(Protocol):
 
 def validate_frame(frame: BodyFrame) -> str | None:
     """None if the frame may go on the wire, else why not."""
-    if not frame.is_finite():  # (BodyFrame.is_finite: every array of the frame)
-        return "not finite"
-    if frame.head_position is not None and not np.all(np.isfinite(frame.head_position)):
-        return "head position not finite"
-    if frame.head_rotation is not None and not np.all(np.isfinite(frame.head_rotation)):
-        return "head rotation not finite"
-    if not np.all(np.isfinite(frame.offsets)):
+    if not all_finite(frame.local_rotations, frame.root_position, frame.world_positions, frame.world_rotations,
+                      frame.head_position, frame.head_rotation, frame.offsets):  # (one test for all; then which)
+        if not frame.is_finite():  # (BodyFrame.is_finite: every array of the frame)
+            return "not finite"
+        if frame.head_position is not None and not np.all(np.isfinite(frame.head_position)):
+            return "head position not finite"
+        if frame.head_rotation is not None and not np.all(np.isfinite(frame.head_rotation)):
+            return "head rotation not finite"
         return "offsets not finite"
-    n = np.linalg.norm(frame.local_rotations, axis=-1)
-    if np.any(np.abs(n - 1.0) > 1e-3):
+    q = np.asarray(frame.local_rotations, dtype=float)
+    n = np.sqrt(np.add.reduce(q * q, axis=-1))  # (np.linalg.norm's arithmetic)
+    if _beyond(n - 1.0, 1e-3):
         return "rotations not unit quaternions"
-    if np.any(np.abs(frame.world_positions) > MAX_ABS_POSITION_M) or np.any(np.abs(frame.root_position) >
-                                                                           MAX_ABS_POSITION_M):
+    if _beyond(frame.world_positions, MAX_ABS_POSITION_M) or _beyond(frame.root_position, MAX_ABS_POSITION_M):
         return "positions out of range"
-    if frame.head_position is not None and np.any(np.abs(frame.head_position) > MAX_ABS_POSITION_M):
+    if frame.head_position is not None and _beyond(frame.head_position, MAX_ABS_POSITION_M):
         return "head position out of range"
     return None
+
+
+def _beyond(a: np.ndarray, limit: float) -> bool:
+    """Some |value| > limit (the values are finite: the largest one tells)."""
+    a = np.abs(a)
+    return a.size > 0 and bool(a.max() > limit)
 
 
 @dataclass
@@ -151,6 +159,11 @@ class Daemon:
         )
         self.role_check = RoleCheck(rate_hz=self.rate_hz)
         self.reach = ReachStep(self.offsets) if self.use_reach else None
+        # An engine whose graph solves the reach with these very settings is handed the weights
+        # (one session.run a tick); any other runs the numpy solve after it.
+        self.reach_in_graph = self.reach is not None and getattr(self.engine, "reach_settings", None) == \
+            self.reach.settings()
+        self.reach_graph_ticks = 0  # ticks sent with the graph's reach (the others: numpy's, or none)
         self.ring.reset()
         self._last_good = None
         self._last_local = None
@@ -175,22 +188,38 @@ class Daemon:
             self.role_check.feed(fed_p, fed_q, all(s == TrackingStatus.OK for s in self.tracking.states))
         self.ring.push(fed_p, fed_q)
         wp, wq = self.ring.window()
+        weight = reached = None
+        if self.reach is not None:  # the easing weights, per sensor, from who is tracking now
+            weight = self.reach.update(np.fromiter((s == TrackingStatus.OK for s in self.tracking.states), bool,
+                                                   len(fed_p)))
         try:
-            local = np.asarray(self.engine.infer(wp, wq), dtype=float)
+            if self.reach_in_graph:  # the network and the reach (on the window's last frame: fed_p, fed_q)
+                local, reached = self.engine.infer_reach(wp, wq, weight)
+            else:
+                local = self.engine.infer(wp, wq)
+            local = np.asarray(local, dtype=float)
             graph_ms = float(getattr(self.engine, "last_ms", 0.0))  # the engine times its own call
         except Exception as e:  # an engine failure must not stop the avatar
             first = (str(e).splitlines() or [""])[0]  # onnxruntime's messages span lines
             self._report_bad("engine", f"pose engine failed ({type(e).__name__}: {first}); holding the last pose")
             local = None
             graph_ms = 0.0
+        intact = False
         if local is not None:
-            local = self._clean_local(local)
+            local, intact = self._clean_local(local)
         if local is not None:
             try:
-                local = self.tracking.steady(local, self._last_local)
-                if self.reach is not None:  # hands, feet and head exactly where their devices are
-                    tracking = np.fromiter((s == TrackingStatus.OK for s in self.tracking.states), bool, len(fed_p))
-                    local = self.reach.apply(local, fed_p[0], fed_p, fed_q, tracking)
+                steadied = self.tracking.steady(local, self._last_local)
+                if self.reach is None:
+                    local = steadied
+                elif reached is not None and intact and (steadied is local or np.array_equal(steadied, local)) \
+                        and np.isfinite(reached).all():
+                    # the graph reached from the network's pose itself: right whenever steady left it as it
+                    # was (every sensor tracking and let go); otherwise the numpy solve from the steadied one
+                    local = reached / np.linalg.norm(reached, axis=-1, keepdims=True)
+                    self.reach_graph_ticks += 1
+                else:  # hands, feet and head exactly where their devices are
+                    local = self.reach.solve(steadied, fed_p[0], fed_p, fed_q, weight)
             except Exception as e:  # the body must not stop on a numerical corner case: the last good pose
                 self._report_bad("post", f"the reach step failed ({type(e).__name__}: {e}); holding the last pose")
                 local = None
@@ -231,23 +260,28 @@ class Daemon:
         else:
             log.debug("%s", msg)
 
-    def _clean_local(self, local: np.ndarray) -> np.ndarray | None:
+    def _clean_local(self, local: np.ndarray) -> tuple[np.ndarray | None, bool]:
+        """The engine's rotations normalised, bad rows replaced by the last good ones (None: nothing
+        to send), and whether they came intact (nothing replaced)."""
         if local.shape != (len(JOINT_NAMES), 4):
             self._report_bad("shape", f"pose engine answered shape {local.shape}, expected ({len(JOINT_NAMES)}, 4)")
-            return None
+            return None, False
+        n = np.sqrt(np.add.reduce(local * local, axis=-1))  # (np.linalg.norm's arithmetic)
+        if n.min() >= 1e-6 and math.isfinite(n.max()):  # (a row with NaN or inf has a norm that is not)
+            return local / n[:, None], True
         bad = ~gate.finite_rows(local)
-        n = np.linalg.norm(local, axis=-1)
         bad |= n < 1e-6
         if np.any(bad):
             self.stats.dropped_frames += 1
             if self._last_local is None:
                 self._report_bad("engine_nan_first", "pose engine answered non-finite rotations and there is no "
                                  "earlier answer to use: nothing is sent until it answers finite ones")
-                return None
+                return None, False
             self._report_bad("engine_nan", "pose engine answered non-finite rotations: using the last good ones")
             local = np.where(bad[:, None], self._last_local, local)
             n = np.linalg.norm(local, axis=-1)
-        return local / n[:, None]
+            return local / n[:, None], False
+        return local / n[:, None], True
 
     def _resend(self, t: float) -> BodyFrame | None:
         g = self._last_good

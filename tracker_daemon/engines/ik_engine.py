@@ -20,6 +20,7 @@ from tracker_daemon.kinematics.skeleton import JOINT_INDEX, TPOSE_LOCAL
 
 class IKPoseEngine:
     name = "ik"
+    reach_settings = None  # the daemon runs the reach step after it, in numpy (engines/base.py)
 
     def __init__(self, offsets: np.ndarray | None = None, config: IKBaselineConfig | None = None,
                  window: int = 64) -> None:

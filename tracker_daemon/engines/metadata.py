@@ -18,6 +18,11 @@ Three graphs make one model (see ``benchmarks/inference.md``):
   root-space dual quaternions, ``phase_dq`` / ``generator_dq`` (K, J, 8) each phase's
   estimate after / before the learned IK, and ``q_sparse`` (K, W, 6, 8) /
   ``displacement`` (K, W, 3), the network's input as the graph prepared it.
+  With the reach step in the graph (metadata ``reach``: the settings of
+  ``tracker_daemon/engines/reach.py`` it solves with, ``{}`` or absent: none), one more input,
+  ``reach_weight`` (6,) float64, the per-sensor easing weights (0: the network's pose), and one
+  more output, ``network_local_rotations`` (J, 4), the rotations before the reach;
+  ``local_rotations`` is then the reached pose.
   ``phases`` K is the shift ensemble (tracker_daemon/engines/shift_ensemble.py): K
   phase windows, their estimates blended in the graph; K = 1 is the paper's plain
   inference.
@@ -69,6 +74,11 @@ OUT_GENERATOR_DQ = "generator_dq"
 OUT_Q_SPARSE = "q_sparse"
 OUT_DISPLACEMENT = "displacement"
 TICK_OUTPUTS = (OUT_LOCAL, OUT_DQ, OUT_PHASE_DQ, OUT_GENERATOR_DQ, OUT_Q_SPARSE, OUT_DISPLACEMENT)
+# with the reach step in the tick graph (metadata ``reach``)
+IN_REACH_WEIGHT = "reach_weight"
+OUT_NETWORK_LOCAL = "network_local_rotations"
+REACH_TICK_OUTPUTS = TICK_OUTPUTS + (OUT_NETWORK_LOCAL,)
+REACH_SETTINGS = ("legs", "head_passes", "twist_share")  # the keys of metadata ``reach``
 # the network graph (offline, dynamic batch): outputs OUT_DQ and OUT_GENERATOR_DQ
 IN_Q_SPARSE = "q_sparse"
 IN_DISPLACEMENT = "displacement"
@@ -100,6 +110,7 @@ class ModelMetadata:
     opset: int = 0
     producer: str = ""
     phases: int = 1  # shift-ensemble phases (realtime graphs)
+    reach: dict[str, Any] = field(default_factory=dict)  # realtime: the reach step's settings in the graph ({}: none)
     config: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, str] = field(default_factory=dict)  # any other metadata_props, as found
 
@@ -126,6 +137,7 @@ class ModelMetadata:
             "opset": str(int(self.opset)),
             "producer": self.producer,
             "phases": str(int(self.phases)),
+            "reach": json.dumps(self.reach, sort_keys=True),
             "config": json.dumps(self.config, sort_keys=True),
         }
         props.update({k: v for k, v in self.extra.items() if k not in props})
@@ -146,7 +158,8 @@ class ModelMetadata:
                                    if fv < FORMAT_VERSION else "(unknown format version)"))
         known = {"format", "format_version", "graph", "batch", "joint_names", "parents", "reference_offsets",
                  "sparse_joints", "sparse_joint_names", "window", "fps", "future_frames", "model_version",
-                 "training_split_hash", "static_graph", "static_outputs", "opset", "producer", "config", "phases"}
+                 "training_split_hash", "static_graph", "static_outputs", "opset", "producer", "config", "phases",
+                 "reach"}
         return cls(
             graph=_parse(props, "graph", str, source),
             joint_names=_parse(props, "joint_names", _json_list(str), source),
@@ -165,6 +178,7 @@ class ModelMetadata:
             opset=int(props.get("opset", "0") or 0),
             producer=props.get("producer", ""),
             phases=_parse(props, "phases", int, source) if "phases" in props else 1,
+            reach=_parse(props, "reach", _json_dict, source) if props.get("reach") else {},  # absent: none
             config=json.loads(props["config"]) if props.get("config") else {},
             extra={k: v for k, v in props.items() if k not in known},
         )
@@ -223,6 +237,12 @@ class ModelMetadata:
             raise bad("fps", "a positive frame rate", self.fps)
         if not 1 <= self.phases <= max(1, self.window // 2):
             raise bad("phases", f"1..{max(1, self.window // 2)}", self.phases)
+        if self.reach:
+            if self.graph != GRAPH_REALTIME:
+                raise bad("reach", "{} (only the tick graph carries the reach step)", self.reach)
+            missing = [k for k in REACH_SETTINGS if k not in self.reach]
+            if missing:
+                raise bad("reach", f"the settings {', '.join(REACH_SETTINGS)}", f"{self.reach} (no {missing[0]})")
 
 
 def _parse(props: Mapping[str, str], name: str, kind, source: str):
@@ -233,6 +253,13 @@ def _parse(props: Mapping[str, str], name: str, kind, source: str):
         return kind(raw)
     except (TypeError, ValueError) as e:
         raise MetadataError(f"{source}: metadata field '{name}' unreadable ({raw[:60]!r}: {e})") from None
+
+
+def _json_dict(raw: str) -> dict:
+    v = json.loads(raw)
+    if not isinstance(v, dict):
+        raise ValueError("not a JSON object")
+    return v
 
 
 def _json_list(item):

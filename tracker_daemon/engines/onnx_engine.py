@@ -16,7 +16,12 @@
   (``dualquat.sparse_from_world``), the network and the learned IK, the blend of the K
   estimates (``shift_ensemble.blend``) and the local rotations
   (``dualquat.local_from_root_space``). Around it only the rotations' hemisphere is
-  kept continuous from tick to tick.
+  kept continuous from tick to tick;
+* a file exported with the reach step in its tick graph (metadata ``reach``) says so in
+  ``reach_settings`` (None otherwise), and ``infer_reach(sparse_pos, sparse_rot, weight)``
+  is then the same one ``session.run`` giving both the network's rotations and the reached
+  ones (``engines/reach.py``, with the daemon's per-sensor easing weights); ``infer`` gives
+  the network's alone.
 
 onnxruntime runs single-threaded by default (``threads=1``) so that the engine
 coexists with SteamVR and a game; ``threads`` raises the intra-op thread count.
@@ -34,12 +39,15 @@ from tracker_daemon.engines.metadata import (
     GRAPH_REALTIME,
     GRAPH_STATIC,
     IN_OFFSETS,
+    IN_REACH_WEIGHT,
     IN_WINDOW_POS,
     IN_WINDOW_ROT,
     OUT_DISPLACEMENT,
     OUT_DQ,
     OUT_LOCAL,
+    OUT_NETWORK_LOCAL,
     OUT_Q_SPARSE,
+    REACH_TICK_OUTPUTS,
     REALTIME_FILE,
     STATIC_FILE,
     TICK_OUTPUTS,
@@ -53,6 +61,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_MODEL = DEFAULT_MODEL_DIR / REALTIME_FILE
 WINDOW = 64
+N_SPARSE = len(SPARSE_JOINTS)  # the sensors: the reach weights' length
 
 
 class EngineError(RuntimeError):
@@ -162,19 +171,31 @@ class OnnxPoseEngine:
         _check_io(self._rt, path, OUT_LOCAL, (J, 4), "output")
         _check_io(self._rt, path, OUT_DQ, (J, 8), "output")
         _check_io(self._st, static_path, IN_OFFSETS, (1, J, 3))
+        # the reach step in the graph: its settings (the daemon compares them with its own), or None
+        self.reach_settings: dict | None = dict(meta.reach) if meta.reach else None
+        if self.reach_settings is not None:
+            _check_io(self._rt, path, IN_REACH_WEIGHT, (S,), dtype="double")
+            _check_io(self._rt, path, OUT_NETWORK_LOCAL, (J, 4), "output")
         self._static_names = [o.name for o in self._st.get_outputs()]
         rt_inputs = {i.name for i in self._rt.get_inputs()}
         missing = [n for n in self._static_names if n not in rt_inputs]
-        if missing or len(rt_inputs) != 3 + len(self._static_names):
+        n_own = 3 + (self.reach_settings is not None)
+        if missing or len(rt_inputs) != n_own + len(self._static_names):
             raise MetadataError(f"{path.name}: graph inputs {sorted(rt_inputs)} do not match the static encoder's "
-                                f"outputs {self._static_names} (files from different exports?)")
+                                f"outputs {self._static_names} and metadata 'reach' {meta.reach} "
+                                "(files from different exports?)")
         self._pos_shape, self._rot_shape = (W, S, 3), (W, S, 4)
-        self._local_only = [OUT_LOCAL]  # preallocated: the tick asks for this alone
+        # preallocated: what a tick asks for (with the reach in the graph, the network's pose is its own output)
+        self._local_only = [OUT_LOCAL] if self.reach_settings is None else [OUT_NETWORK_LOCAL]
+        self._both = [OUT_NETWORK_LOCAL, OUT_LOCAL]
+        self._outputs = list(TICK_OUTPUTS if self.reach_settings is None else REACH_TICK_OUTPUTS)
+        self._no_reach = np.zeros(N_SPARSE)
         self._feed: dict[str, np.ndarray] | None = None
         self._prev: np.ndarray | None = None
+        self._prev_reached: np.ndarray | None = None
         self.last_ms = 0.0
-        log.info("SparsePoser ONNX model %s (%s, split %s), %d thread(s)", path, meta.model_version,
-                 meta.training_split_hash, self.threads)
+        log.info("SparsePoser ONNX model %s (%s, split %s), %d thread(s)%s", path, meta.model_version,
+                 meta.training_split_hash, self.threads, ", the reach step in the graph" if self.reach_settings else "")
 
     # ------------------------------------------------------------------ PoseEngine
 
@@ -190,7 +211,10 @@ class OnnxPoseEngine:
         # The per-skeleton inputs stay in the feed; each tick sets the window's two.
         self._feed = {IN_OFFSETS: o, **{n: np.ascontiguousarray(f, dtype=np.float32)
                                          for n, f in zip(self._static_names, feats)}}
+        if self.reach_settings is not None:
+            self._feed[IN_REACH_WEIGHT] = self._no_reach  # 0: the network's pose (infer, outputs)
         self._prev = None
+        self._prev_reached = None
 
     def _window(self, sparse_pos: np.ndarray, sparse_rot: np.ndarray) -> dict[str, np.ndarray]:
         """The feed with this window in it (float64, contiguous: the ring buffer's views pass as they are)."""
@@ -215,10 +239,16 @@ class OnnxPoseEngine:
         self.last_ms = (time.perf_counter() - t0) * 1000.0
         return outs
 
-    def outputs(self, sparse_pos: np.ndarray, sparse_rot: np.ndarray) -> dict[str, np.ndarray]:
+    def outputs(self, sparse_pos: np.ndarray, sparse_rot: np.ndarray,
+                reach_weight: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Every output of the tick graph for one window (see ``engines/metadata.py``): local_rotations,
-        dq, phase_dq, generator_dq, q_sparse, displacement (no hemisphere alignment)."""
-        return dict(zip(TICK_OUTPUTS, self._run(list(TICK_OUTPUTS), self._window(sparse_pos, sparse_rot))))
+        dq, phase_dq, generator_dq, q_sparse, displacement, and with the reach in the graph
+        network_local_rotations (``reach_weight``: its weights, default 0; no hemisphere alignment)."""
+        feed = self._window(sparse_pos, sparse_rot)
+        if self.reach_settings is not None:
+            feed = dict(feed)  # the weights for this call only
+            feed[IN_REACH_WEIGHT] = self._no_reach if reach_weight is None else self._weights(reach_weight)
+        return dict(zip(self._outputs, self._run(self._outputs, feed)))
 
     def network_input(self, sparse_pos: np.ndarray, sparse_rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World transforms (W, 6, 3), (W, 6, 4) -> the network input the graph prepared: q_sparse
@@ -232,16 +262,45 @@ class OnnxPoseEngine:
         return self._run([OUT_DQ], self._window(sparse_pos, sparse_rot))[0].astype(np.float64)
 
     def infer(self, sparse_pos: np.ndarray, sparse_rot: np.ndarray) -> np.ndarray:
-        """Local rotations (J, 4) of the current (last) frame: one session.run."""
+        """Local rotations (J, 4) of the current (last) frame, the network's: one session.run."""
         local = self._run(self._local_only, self._window(sparse_pos, sparse_rot))[0].astype(np.float64)
-        prev = self._prev
-        if prev is not None:  # quat.align_hemisphere, inlined: the receivers see a continuous stream
-            local *= np.where(np.einsum("ij,ij->i", local, prev) < 0.0, -1.0, 1.0)[:, None]
-        self._prev = local
+        self._prev = local = _aligned(local, self._prev)
         return local
+
+    def infer_reach(self, sparse_pos: np.ndarray, sparse_rot: np.ndarray,
+                    reach_weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """With the reach step in the graph (``reach_settings`` not None): the network's local
+        rotations (J, 4) and the reached ones, the limbs and head of the sensors eased by
+        ``reach_weight`` (6,) onto the window's last frame (``ReachStep.solve``): one session.run."""
+        if self.reach_settings is None:
+            raise RuntimeError(f"{self.path.name}: this model's tick graph has no reach step (re-export it)")
+        feed = self._window(sparse_pos, sparse_rot)
+        feed[IN_REACH_WEIGHT] = self._weights(reach_weight)
+        try:
+            net, reached = self._run(self._both, feed)
+        finally:
+            feed[IN_REACH_WEIGHT] = self._no_reach  # the feed's default for the other calls
+        self._prev = net = _aligned(net.astype(np.float64), self._prev)
+        self._prev_reached = reached = _aligned(reached.astype(np.float64), self._prev_reached)
+        return net, reached
+
+    @staticmethod
+    def _weights(w: np.ndarray) -> np.ndarray:
+        w = np.ascontiguousarray(w, dtype=np.float64)
+        if w.shape != (N_SPARSE,):
+            raise ValueError(f"reach_weight: expected shape ({N_SPARSE},), found {w.shape}")
+        return w
 
     def describe(self) -> str:
         m = self.metadata
         return (f"SparsePoser ONNX {self.path.name} ({m.model_version}, window {m.window}, "
                 f"{self.phases} phase{'s' if self.phases != 1 else ''}, "
+                f"{'the reach step in the graph, ' if self.reach_settings else ''}"
                 f"{self.threads} thread{'s' if self.threads != 1 else ''})")
+
+
+def _aligned(local: np.ndarray, prev: np.ndarray | None) -> np.ndarray:
+    """quat.align_hemisphere, inlined (in place): the receivers see a continuous stream."""
+    if prev is not None:
+        local *= np.where(np.einsum("ij,ij->i", local, prev) < 0.0, -1.0, 1.0)[:, None]
+    return local

@@ -10,6 +10,13 @@ solves the last few centimetres analytically and touches nothing else:
   needs it, keeping the network's own swivel (its elbow or knee) as the pole; then the hand takes
   the controller's rotation, and the foot the foot tracker's (the toes straight on it, as the
   calibration measured the tracker's joint);
+- **forearm twist**: of the hand's twist about the forearm (pronation and supination), the forearm
+  bone takes ``twist_share`` (half by default) and the wrist keeps the rest, so that a skinned
+  forearm turns along its length instead of wrapping like a sweet at the wrist. Turning the forearm
+  about its own axis moves neither the hand nor its world rotation. The mocap itself does not agree
+  on a split: dataset-1's solver leaves the forearm untwisted (all of it at the wrist, up to 48
+  degrees), dataset-2's puts it in the forearm (the wrist steady at about 7 degrees); half is the
+  spread of Unity's humanoid default (lower-arm twist 0.5);
 - **head**: a few damped passes of cyclic coordinate descent over spine, chest and neck aim the
   head at the headset's joint, then the head takes the headset's rotation. It runs first, so
   the arms are solved from where the shoulders end up.
@@ -17,6 +24,11 @@ solves the last few centimetres analytically and touches nothing else:
 A limb whose device is not tracking (held, lost, fading back) is left to the network, and the
 step eases in and out over ``ease_frames`` frames when that changes, so it never adds a jump.
 Out-of-reach targets are approached with the limb straight.
+
+Two halves: :meth:`ReachStep.update` (the easing weights from the tracking flags: a few numpy
+calls, always here) and :meth:`ReachStep.solve` (the geometry). An engine whose tick graph
+carries the solve (``export/reach_graph.py``, its torch twin, held to this one by
+tests/test_reach_graph.py) is handed the weights instead; :meth:`ReachStep.apply` is both.
 """
 from __future__ import annotations
 
@@ -33,12 +45,12 @@ from tracker_daemon.tracking.sensors import HEAD, SENSOR_INDEX, SENSORS, Role
 J = JOINT_INDEX
 _DOWN = np.array([0.0, -1.0, 0.0])
 _FWD = np.array([0.0, 0.0, 1.0])
-_SPINE = (J["Spine"], J["Chest"], J["Neck"])
-_SPINE_SHARE = (0.25, 0.35, 0.5)  # of the remaining aim each takes, per pass (damped: no whip)
+SPINE = (J["Spine"], J["Chest"], J["Neck"])
+SPINE_SHARE = (0.25, 0.35, 0.5)  # of the remaining aim each takes, per pass (damped: no whip)
 
 
 @dataclass
-class _Limb:
+class Limb:
     sensor: int  # index in the sensor table
     upper: int  # UpperArm / UpperLeg
     lower: int  # LowerArm / LowerLeg
@@ -47,16 +59,17 @@ class _Limb:
     fallback_pole: np.ndarray
 
 
-def _limbs() -> list[_Limb]:
+def limbs() -> list[Limb]:
+    """The four limbs in the sensor table's order, each with its joints."""
     out = []
     for s in SENSORS:
         if s.limb is None:
             continue
         chain = LIMB_CHAINS[s.limb]  # shoulder/hip .. end effector
         if s.limb.endswith("arm"):
-            out.append(_Limb(SENSOR_INDEX[s.role], chain[1], chain[2], chain[3], None, _DOWN))
+            out.append(Limb(SENSOR_INDEX[s.role], chain[1], chain[2], chain[3], None, _DOWN))
         else:
-            out.append(_Limb(SENSOR_INDEX[s.role], chain[0], chain[1], chain[2], chain[3], _FWD))
+            out.append(Limb(SENSOR_INDEX[s.role], chain[0], chain[1], chain[2], chain[3], _FWD))
     return out
 
 
@@ -66,25 +79,45 @@ class ReachStep:
     ease_frames: int = 10
     legs: bool = True  # also the legs (False: arms and head only)
     head_passes: int = 3  # damped CCD passes over the spine (more: closer, and dearer)
-    _limbs: list[_Limb] = field(default_factory=_limbs)
+    twist_share: float = 0.5  # of the hand's twist about the forearm, the forearm's part (0: all at the wrist)
+    _limbs: list[Limb] = field(default_factory=limbs)
     # per sensor, how much of the correction is applied (1 from the start: there is no earlier frame to
     # jump from; it eases out and back in as its device stops and starts tracking)
     _weight: np.ndarray = field(default_factory=lambda: np.ones(len(SENSORS)))
+
+    def settings(self) -> dict:
+        """What the solve depends on besides the skeleton (an engine's graph must solve with the same)."""
+        return {"legs": bool(self.legs), "head_passes": int(self.head_passes), "twist_share": float(self.twist_share)}
+
+    @property
+    def weight(self) -> np.ndarray:
+        """(6,) per sensor, how much of the correction is applied now."""
+        return self._weight
+
+    def update(self, tracking: np.ndarray) -> np.ndarray:
+        """One frame of easing: ``tracking`` (6,) which sensors are tracking now -> the weights (6,)."""
+        step = 1.0 / max(self.ease_frames, 1)
+        self._weight = np.clip(self._weight + np.where(tracking, step, -step), 0.0, 1.0)
+        return self._weight
 
     def apply(self, local: np.ndarray, root: np.ndarray, target_pos: np.ndarray, target_rot: np.ndarray,
               tracking: np.ndarray) -> np.ndarray:
         """Local rotations (J, 4) with the tracked limbs and head on their targets (the sensors'
         fed joints (6, 3), (6, 4)); ``tracking`` (6,) which sensors are tracking now."""
-        step = 1.0 / max(self.ease_frames, 1)
-        self._weight = np.clip(self._weight + np.where(tracking, step, -step), 0.0, 1.0)
-        if not self._weight.any():
+        return self.solve(local, root, target_pos, target_rot, self.update(tracking))
+
+    def solve(self, local: np.ndarray, root: np.ndarray, target_pos: np.ndarray, target_rot: np.ndarray,
+              weight: np.ndarray) -> np.ndarray:
+        """The solve alone, with the per-sensor weights (6,) given (0: left to the network, 1: on
+        target, between: the slerp from the one to the other)."""
+        w = np.asarray(weight, dtype=float)
+        if not w.any():
             return local
         out = np.array(local, dtype=float)
-        w = self._weight
         if w[HEAD] > 0:
             self._head(out, root, target_pos[HEAD], target_rot[HEAD])
             if w[HEAD] < 1:  # easing: blend the spine before the arms are solved from its shoulders
-                joints = _JOINTS_OF_SENSOR[HEAD]
+                joints = JOINTS_OF_SENSOR[HEAD]
                 out[joints] = quat.slerp(np.asarray(local, float)[joints], out[joints], np.full(len(joints), w[HEAD]))
         pos, rot = forward_kinematics_frame(out, root, self.offsets)
         solved = np.array(out)
@@ -94,7 +127,7 @@ class ReachStep:
             if w[limb.sensor] > 0:
                 self._limb(solved, pos, rot, limb, target_pos[limb.sensor], target_rot[limb.sensor])
                 if w[limb.sensor] < 1:  # easing in or out: towards what it was before this limb's solve
-                    joints = _JOINTS_OF_SENSOR[limb.sensor]
+                    joints = JOINTS_OF_SENSOR[limb.sensor]
                     solved[joints] = quat.slerp(out[joints], solved[joints], np.full(len(joints), w[limb.sensor]))
         return solved
 
@@ -102,12 +135,12 @@ class ReachStep:
         # One FK; each turn of a spine joint then carries the chain above it along (rotate about
         # the joint), so the passes cost a few small products, not a body's FK each.
         pos, rot = forward_kinematics_frame(local, root, self.offsets)
-        chain = (*_SPINE, J["Head"])
+        chain = (*SPINE, J["Head"])
         cp = {j: pos[j].copy() for j in chain}
         cr = {j: rot[j].copy() for j in chain}
         identity = np.array([1.0, 0.0, 0.0, 0.0])
         for _ in range(self.head_passes):
-            for i, (j, share) in enumerate(zip(_SPINE, _SPINE_SHARE)):
+            for i, (j, share) in enumerate(zip(SPINE, SPINE_SHARE)):
                 a, b = cp[J["Head"]] - cp[j], tp - cp[j]
                 if np.dot(a, a) < 1e-12 or np.dot(b, b) < 1e-12:
                     continue
@@ -117,12 +150,12 @@ class ReachStep:
                         cp[k] = cp[j] + quat.rotate(turn, cp[k] - cp[j])
                     cr[k] = quat.mul(turn, cr[k])
         parent = rot[J["Hips"]]
-        for j in _SPINE:  # a world turn about the joint: L = G_parent^-1 G
+        for j in SPINE:  # a world turn about the joint: L = G_parent^-1 G
             local[j] = quat.normalize(quat.mul(quat.conj(parent), cr[j]))
             parent = cr[j]
         local[J["Head"]] = quat.normalize(quat.mul(quat.conj(cr[J["Neck"]]), tq))
 
-    def _limb(self, local: np.ndarray, pos: np.ndarray, rot: np.ndarray, limb: _Limb, tp: np.ndarray,
+    def _limb(self, local: np.ndarray, pos: np.ndarray, rot: np.ndarray, limb: Limb, tp: np.ndarray,
               tq: np.ndarray) -> None:
         o = self.offsets
         if limb.toes is None:
@@ -148,10 +181,32 @@ class ReachStep:
         local[limb.upper] = quat.normalize(quat.mul(quat.conj(parent), g_upper))
         local[limb.lower] = quat.normalize(quat.mul(quat.conj(g_upper), g_lower))
         local[limb.end] = quat.normalize(quat.mul(quat.conj(g_lower), end_rot))
+        if limb.toes is None and self.twist_share > 0:
+            _share_twist(local, limb.lower, limb.end, o[limb.end], self.twist_share)
+
+
+def _share_twist(local: np.ndarray, lower: int, end: int, bone: np.ndarray, share: float) -> None:
+    """Move ``share`` of the end joint's twist about the bone (its offset in the lower joint's
+    frame) into the lower joint: L_lower T, T^-1 L_end with T that part of the twist about
+    the bone, so the end joint's position and world rotation stay as they were."""
+    n = float(np.linalg.norm(bone))
+    if n < 1e-9:
+        return
+    axis = bone / n
+    q = local[end]
+    half = np.arctan2(float(np.dot(q[1:], axis)), float(q[0]))  # half the twist angle, in (-pi, pi]
+    if half > np.pi / 2:  # the short way round: the twist in (-180, 180] degrees
+        half -= np.pi
+    elif half < -np.pi / 2:
+        half += np.pi
+    part = share * half
+    t = np.array([np.cos(part), *(np.sin(part) * axis)])
+    local[lower] = quat.normalize(quat.mul(local[lower], t))
+    local[end] = quat.normalize(quat.mul(quat.conj(t), q))
 
 
 # The joints each sensor's correction touches (for easing).
-_JOINTS_OF_SENSOR: dict[int, np.ndarray] = {SENSOR_INDEX[Role.HEAD]: np.array([*_SPINE, J["Head"]])}
-for _limb in _limbs():
-    _JOINTS_OF_SENSOR[_limb.sensor] = np.array([_limb.upper, _limb.lower, _limb.end]
+JOINTS_OF_SENSOR: dict[int, np.ndarray] = {SENSOR_INDEX[Role.HEAD]: np.array([*SPINE, J["Head"]])}
+for _limb in limbs():
+    JOINTS_OF_SENSOR[_limb.sensor] = np.array([_limb.upper, _limb.lower, _limb.end]
                                                + ([_limb.toes] if _limb.toes is not None else []))

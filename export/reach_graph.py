@@ -1,0 +1,332 @@
+"""The reach step as a graph: the torch twin of ``tracker_daemon/engines/reach.py``
+(``ReachStep.solve``), for the tick graph, so that with the reach on a tick is still one
+``session.run``.
+
+The same arithmetic as the numpy step, in float64, with its branches as selections:
+
+* head: one FK of the spine, then ``head_passes`` x 3 damped CCD turns (``between`` and the
+  slerp from identity as one power of a quaternion), each carrying the chain above its joint
+  along; the head takes the headset's rotation; the spine eases with the head's weight;
+* limbs, the four at once (arms first): the FK from the eased spine (a leg's "shoulder" is an
+  identity joint with no offset), ``analytic_ik.two_bone_ik`` with the network's elbow or knee
+  as the pole, the two swings, the hand on the controller's rotation or the toes on the foot
+  tracker's, the forearm's share of the hand's twist (arms), and each limb's easing slerp;
+* the guards for degenerate vectors (a zero aim, opposite directions, a zero bone) are
+  ``torch.where``; a weight of 0 passes the network's rotations through untouched, and with
+  every weight 0 the solve is skipped altogether (``torch.cond``: an ONNX If).
+
+Quaternion products are the MatMul forms of ``export/tick_graph.py`` (same-shape operands, or a
+single row against a few). What it costs is onnxruntime's per-node overhead on its ~760 tiny
+nodes (the head's CCD about half of them): about half the numpy step's time. Two traps of the
+toolchain, kept out: onnxruntime's CPU kernels have no double Atan or Acos (:func:`_atan` is
+float32), and the exporter's optimiser drops a scalar below 1e-8 added to a tensor as "x + 0"
+(such constants are (1, 1) buffers).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from export.tick_graph import product_matrices
+from tracker_daemon.engines.reach import JOINTS_OF_SENSOR, SPINE, SPINE_SHARE, limbs
+from tracker_daemon.kinematics.skeleton import JOINT_INDEX, N_JOINTS, PARENTS
+from tracker_daemon.tracking.sensors import HEAD, N_SENSORS
+
+J = JOINT_INDEX
+HIPS, HEAD_JOINT = J["Hips"], J["Head"]
+_NONE = N_JOINTS  # the extra row (identity rotation, zero offset) a leg's missing shoulder reads
+
+
+def _f64(x) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(x, dtype=float), dtype=torch.float64).clone()
+
+
+def _long(x) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(x), dtype=torch.long).clone()
+
+
+def _pair_matrices() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """f = (u, v) (n, 6) -> ((f @ a) * (f @ b)) @ c = (u.v, u x v, u.u, v.v) (n, 6)."""
+    a, b = np.zeros((6, 36)), np.zeros((6, 36))
+    for i in range(6):
+        for k in range(6):
+            a[i, 6 * i + k] = 1.0
+            b[k, 6 * i + k] = 1.0
+    c = np.zeros((36, 6))
+    for i in range(3):
+        c[6 * i + 3 + i, 0] = 1.0  # u.v
+        c[6 * i + i, 4] = 1.0  # u.u
+        c[6 * (3 + i) + 3 + i, 5] = 1.0  # v.v
+    for col, (i, k) in enumerate(((1, 2), (2, 0), (0, 1))):  # (u x v)_col = u_i v_k - u_k v_i
+        c[6 * i + 3 + k, 1 + col] += 1.0
+        c[6 * k + 3 + i, 1 + col] -= 1.0
+    return a, b, c
+
+
+def _atan(x: torch.Tensor) -> torch.Tensor:
+    """atan in float32 (onnxruntime's CPU kernels have no double Atan, Acos or Asin): 6e-8 relative,
+    a tenth of a micrometre on an arm's length."""
+    return torch.atan(x.to(torch.float32)).to(torch.float64)
+
+
+def _path_from_hips(j: int) -> list[int]:
+    """The joints from the hips (not included) down to ``j``."""
+    path = []
+    while j != HIPS:
+        path.append(int(j))
+        j = int(PARENTS[j])
+    return path[::-1]
+
+
+def _unreached(local: torch.Tensor, *_: torch.Tensor) -> torch.Tensor:
+    return local.to(torch.float64).clone()
+
+
+def _cross_with(axis: np.ndarray) -> np.ndarray:
+    """M (3, 3) with u @ M = u x axis."""
+    return np.stack([np.cross(e, axis) for e in np.eye(3)])
+
+
+class ReachGraph(nn.Module):
+    """local (J, 4) the network's rotations, target_pos (6, 3) and target_rot (6, 4) float64 the
+    sensors' fed joints (the root at target_pos[0]), offsets (J, 3) the user's skeleton, weight
+    (6,) float64 per sensor -> local rotations (J, 4) float64 with the reach applied:
+    ``ReachStep(offsets, legs=, head_passes=, twist_share=).solve(local, target_pos[0], target_pos,
+    target_rot, weight)``."""
+
+    def __init__(self, legs: bool = True, head_passes: int = 3, twist_share: float = 0.5) -> None:
+        super().__init__()
+        self.legs, self.head_passes, self.twist_share = bool(legs), int(head_passes), float(twist_share)
+        mats = product_matrices()
+        for k, v in mats.items():
+            self.register_buffer(k, _f64(v))
+        self.register_buffer("hamilton_v", _f64(mats["hamilton"][:, 1:]))  # the vector part alone
+        for k, v in zip(("pair_a", "pair_b", "pair_c"), _pair_matrices()):
+            self.register_buffer(k, _f64(v))
+        self.register_buffer("cross_x", _f64(_cross_with(np.array([1.0, 0.0, 0.0]))))
+        self.register_buffer("cross_y", _f64(_cross_with(np.array([0.0, 1.0, 0.0]))))
+        self.register_buffer("identity", _f64([[1.0, 0.0, 0.0, 0.0]]))
+        # two_bone_ik's 1e-9 m short of straight, as a (1, 1) tensor: the exporter's optimiser drops a
+        # scalar added or subtracted below 1e-8 as "x + 0" (onnxscript's no-op rules match with tolerance)
+        self.register_buffer("straight_slack", _f64([[1e-9]]))
+        # head: the spine chain's FK (offsets of Spine, Chest, Neck, Head; positions as a running sum),
+        # then the CCD's masks per step (positions: rows S, C, N, H, the target; rotations: S, C, N)
+        self.spine, self.shares = list(SPINE), list(SPINE_SHARE)
+        spine_rows = [*SPINE, HEAD_JOINT]
+        self.register_buffer("spine_rows", _long(spine_rows))
+        self.register_buffer("tri4", _f64(np.tril(np.ones((4, 4)))))
+        for i in range(len(SPINE)):
+            self.register_buffer(f"pos_mask{i}", torch.tensor([[i < k < 4] for k in range(5)]))
+            self.register_buffer(f"rot_mask{i}", torch.tensor([[k >= i] for k in range(3)]))
+        # limbs, arms first, each as its chain from the hips (a leg's padded in front with identity
+        # joints without offsets); the spine's joints read from the eased spine (rows J+1..)
+        order = sorted(limbs(), key=lambda limb: limb.toes is not None)
+        self.n_arms = sum(limb.toes is None for limb in order)
+        paths = [_path_from_hips(limb.end) for limb in order]
+        self.depth = depth = max(len(path) for path in paths)
+        paths = [[_NONE] * (depth - len(path)) + path for path in paths]
+        if any(path[-3:] != [limb.upper, limb.lower, limb.end] for path, limb in zip(paths, order)):
+            raise ValueError("reach graph: a limb's chain is not upper, lower, end")
+        row_of = {j: N_JOINTS + 1 + r for r, j in enumerate(spine_rows)}
+        steps = np.array(paths).T  # (depth, limbs)
+        self.register_buffer("path_rot", _long([row_of.get(j, j) for j in steps.reshape(-1)]))
+        self.register_buffer("path_off", _long(steps.reshape(-1)))
+        self.register_buffer("tri", _f64(np.tril(np.ones((depth, depth)))))
+        self.register_buffer("toes_idx", _long([_NONE if limb.toes is None else limb.toes for limb in order]))
+        self.register_buffer("fallback_pole", _f64([limb.fallback_pole for limb in order]))
+        self.register_buffer("is_leg", torch.tensor([[limb.toes is not None] for limb in order]))
+        sensors = [limb.sensor for limb in order]
+        self.register_buffer("limb_sensor", _long(sensors))
+        self.register_buffer("share", _f64([[self.twist_share]] * self.n_arms))
+        serve = np.ones(N_SENSORS)  # legs off: the feet's weights count as 0
+        if not self.legs:
+            serve[[limb.sensor for limb in order if limb.toes is not None]] = 0.0
+        self.register_buffer("serve", _f64(serve))
+        # the output: each joint from the network (rows 0..J-1), the spine (J..J+3) or the limbs
+        # (J+4..: the uppers, lowers and ends of the four limbs, then the legs' toes)
+        limb_rows = [*steps[-3], *steps[-2], *steps[-1], *(limb.toes for limb in order if limb.toes is not None)]
+        pick = list(range(N_JOINTS))
+        for r, j in enumerate(spine_rows + limb_rows):
+            pick[j] = N_JOINTS + r
+        self.register_buffer("pick", _long(pick))
+        self.register_buffer("limb_rows", _long(limb_rows))
+        row_sensor = sensors * 3 + sensors[self.n_arms:]
+        self.register_buffer("row_weight", _long(row_sensor))
+        jw = [N_SENSORS] * N_JOINTS  # per joint, its sensor's weight (index 6: a constant 1)
+        for j in spine_rows:
+            jw[j] = HEAD
+        for j, k in zip(limb_rows, row_sensor):
+            jw[j] = k
+        self.register_buffer("joint_weight", _long(jw))
+        if sorted(spine_rows) != sorted(JOINTS_OF_SENSOR[HEAD].tolist()):
+            raise ValueError("reach graph: the head's joints differ from the numpy step's")
+
+    # ------------------------------------------------------------------ quaternion algebra
+
+    def mul(self, a: torch.Tensor, b: torch.Tensor, sa: str = "sa", sb: str = "sb") -> torch.Tensor:
+        return torch.matmul(torch.matmul(a, getattr(self, sa)) * torch.matmul(b, getattr(self, sb)), self.hamilton)
+
+    def rotate(self, q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """q (0, v) q* for unit q: (n or 1, 4), (n, 3) -> (n, 3)."""
+        m = self.mul(q, v, sb="sb_pure")
+        return torch.matmul(torch.matmul(m, self.sa) * torch.matmul(q, self.sb_conj), self.hamilton_v)
+
+    @staticmethod
+    def normalize(q: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+        return q / torch.clamp_min(torch.linalg.vector_norm(q, dim=-1, keepdim=True), eps)
+
+    def pair(self, f: torch.Tensor) -> torch.Tensor:
+        """f = (u, v) (n, 6) -> (n, 6): u.v, u x v, u.u, v.v."""
+        return torch.matmul(torch.matmul(f, self.pair_a) * torch.matmul(f, self.pair_b), self.pair_c)
+
+    def between(self, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """``quat.between`` (n, 3), (n, 3) -> (n, 4), opposite directions included."""
+        g = self.pair(torch.cat([u, v], dim=-1))
+        dot, c, lengths = torch.split(g, [1, 3, 2], dim=-1)  # (one node; slices are one each)
+        uu = lengths[:, 0:1]
+        nn_ = torch.sqrt(torch.prod(lengths, dim=-1, keepdim=True))  # |u| |v|
+        q = torch.cat([nn_ + dot, c], dim=-1)
+        # opposite: half a turn about an axis orthogonal to u (u x X, else u x Y)
+        ox = torch.matmul(u, self.cross_x)
+        small = torch.sum(ox * ox, dim=-1, keepdim=True) < 1e-12 * uu
+        ortho = torch.where(small, torch.matmul(u, self.cross_y), ox)
+        q = torch.where(dot < (-1.0 + 1e-9) * nn_, torch.cat([torch.zeros_like(dot), ortho], dim=-1), q)
+        return self.normalize(q)
+
+    def aim(self, f: torch.Tensor, share: float) -> torch.Tensor:
+        """``slerp(identity, between(a, b), share)`` for f = (a, b) (1, 6), identity where a or b is
+        shorter than a micrometre (the numpy step skips the turn); a turn from exactly opposite
+        directions is left undone (numpy picks any axis; no spine and headset meet that)."""
+        g = self.pair(f)
+        dot, c, lengths = torch.split(g, [1, 3, 2], dim=-1)
+        x = torch.sqrt(torch.prod(lengths, dim=-1, keepdim=True)) + dot  # |a||b| + a.b
+        nc = torch.linalg.vector_norm(c, dim=-1, keepdim=True)
+        nq = torch.linalg.vector_norm(torch.cat([x, c], dim=-1), dim=-1, keepdim=True)
+        # between(a, b) is (x, c) / |(x, c)|, of half angle h: tan(h / 2) = |c| / (|(x, c)| + x)
+        part = (2.0 * share) * _atan(nc / torch.clamp_min(nq + x, 1e-300))
+        turn = torch.cat([torch.cos(part), torch.sin(part) * c / torch.clamp_min(nc, 1e-300)], dim=-1)
+        return torch.where(torch.amin(lengths, dim=-1, keepdim=True) >= 1e-12, turn, self.identity)
+
+    def slerp(self, a: torch.Tensor, b: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """``quat.slerp`` (n, 4), (n, 4), t (n, 1); b itself where t >= 1 (the numpy step does not
+        slerp then)."""
+        bb = torch.where(torch.sum(a * b, dim=-1, keepdim=True) < 0, -b, b)
+        # the angle as 2 atan(|a - b| / |a + b|) (numpy: arccos(|a . b|); no double Acos here), and
+        # at least 1e-9 (numpy's linear blend below 1e-6: the same to 1e-18)
+        theta = torch.clamp_min(2.0 * _atan(torch.linalg.vector_norm(a - bb, dim=-1, keepdim=True)
+                                            / torch.linalg.vector_norm(a + bb, dim=-1, keepdim=True)), 1e-9)
+        s = torch.sin(theta)
+        out = self.normalize(torch.sin((1.0 - t) * theta) / s * a + torch.sin(t * theta) / s * bb)
+        return torch.where(t >= 1.0, b, out)
+
+    # ------------------------------------------------------------------ the solve
+
+    def forward(self, local: torch.Tensor, target_pos: torch.Tensor, target_rot: torch.Tensor,
+                offsets: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        # an ONNX If: every weight 0 (--reach off, a plain infer, every device lost) costs ~10 us, not the solve
+        return torch.cond(torch.sum(weight) > 0.0, self._solve, _unreached,
+                          (local, target_pos, target_rot, offsets, weight))
+
+    def _solve(self, local: torch.Tensor, target_pos: torch.Tensor, target_rot: torch.Tensor,
+               offsets: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        raw = local.to(torch.float64)
+        net = self.normalize(raw)
+        o = offsets.to(torch.float64)
+        w = torch.cat([weight.to(torch.float64) * self.serve, torch.ones(1, dtype=torch.float64)]).reshape(-1, 1)
+        root = target_pos[0:1]
+        spine = self._head(net, root, target_pos[HEAD : HEAD + 1], target_rot[HEAD : HEAD + 1], o)
+        spine = self.slerp(net[self.spine_rows], spine, w[HEAD : HEAD + 1])
+        solved = self._limbs(net, spine, root, target_pos, target_rot, o)
+        solved = self.slerp(net[self.limb_rows], solved, w[self.row_weight])
+        out = torch.index_select(torch.cat([raw, spine, solved], dim=0), 0, self.pick)
+        # every joint of a sensor at weight 0: the network's rotation as it came, bit for bit
+        return torch.where(w[self.joint_weight] <= 0.0, raw, out)
+
+    def _head(self, net, root, tp, tq, o) -> torch.Tensor:
+        """Spine, Chest, Neck, Head local rotations (4, 4) aiming the head at ``tp`` (1, 3)."""
+        r0 = net[0:1]
+        rot = [self.mul(r0, net[self.spine[0] : self.spine[0] + 1])]
+        for j in self.spine[1:]:
+            rot.append(self.mul(rot[-1], net[j : j + 1]))
+        R = torch.cat(rot, dim=0)  # world S, C, N
+        # each joint's offset turned by its parent's world rotation, summed up the chain
+        steps = self.rotate(torch.cat([r0, R], dim=0), o[self.spine_rows])
+        P = torch.cat([root + torch.matmul(self.tri4, steps), tp], dim=0)  # (5, 3): S, C, N, H, the target
+        for _ in range(self.head_passes):
+            for i, share in enumerate(self.shares):
+                pivot = P[i : i + 1]
+                D = P - pivot  # the chain and the target about joint i
+                turn = self.aim(D[3:5].reshape(1, 6), share)
+                P = torch.where(getattr(self, f"pos_mask{i}"), pivot + self.rotate(turn, D), P)
+                R = self.mul(turn, R) if i == 0 else torch.where(getattr(self, f"rot_mask{i}"), self.mul(turn, R), R)
+        parents = torch.cat([r0, R], dim=0)  # Hips, S, C, N
+        children = torch.cat([R, tq], dim=0)  # S, C, N, the headset's joint
+        return self.normalize(self.mul(parents, children, sa="sa_conj"))
+
+    def _limbs(self, net, spine, root, tp, tq, o) -> torch.Tensor:
+        """The limbs' solved rotations: uppers (4), lowers (4), ends (4), the legs' toes (2)."""
+        r0 = net[0:1]
+        n = len(self.limb_sensor)
+        L = torch.index_select(torch.cat([net, self.identity, spine], dim=0), 0, self.path_rot).reshape(self.depth, n, 4)
+        ext_o = torch.cat([o, torch.zeros(1, 3, dtype=o.dtype)], dim=0)
+        O = torch.index_select(ext_o, 0, self.path_off)
+        G = [self.mul(r0, L[0])]
+        for k in range(1, self.depth):
+            G.append(self.mul(G[-1], L[k]))
+        steps = self.rotate(torch.cat([r0.expand(n, 4), *G[:-1]], dim=0), O).reshape(self.depth, n * 3)
+        P = (root.reshape(1, 3) + torch.matmul(self.tri, steps).reshape(self.depth, n, 3))
+        g0, g1, g2, g3 = G[-4:]  # the upper's parent, upper, lower, end
+        a, p_lower, p_end = P[-3], P[-2], P[-1]
+        t_pos, t_rot = tp[self.limb_sensor], tq[self.limb_sensor]
+        end_rot = torch.where(self.is_leg, g3, t_rot)  # the hand takes the controller's; the foot keeps its own
+        target = t_pos - self.rotate(end_rot, torch.index_select(ext_o, 0, self.toes_idx))  # (arms: no offset)
+        l1 = torch.linalg.vector_norm(O[-2 * n : -n], dim=-1, keepdim=True)
+        l2 = torch.linalg.vector_norm(O[-n:], dim=-1, keepdim=True)
+        u1, u2 = self._two_bone(a, target, l1, l2, p_lower - a)
+        swing1 = self.between(p_lower - a, u1)
+        g_upper = self.mul(swing1, g1)
+        swing2 = self.between(self.rotate(swing1, p_end - p_lower), u2)
+        g_lower = self.mul(swing2, self.mul(swing1, g2))
+        upper = self.mul(g0, g_upper, sa="sa_conj")
+        lower = self.mul(g_upper, g_lower, sa="sa_conj")
+        end = self.mul(g_lower, end_rot, sa="sa_conj")
+        na = self.n_arms
+        toes = self.mul(g3[na:], t_rot[na:], sa="sa_conj")
+        if self.twist_share > 0:
+            arm_lower, arm_end = self._share_twist(lower[:na], self.normalize(end[:na]), O[-n:][:na])
+            lower = torch.cat([arm_lower, lower[na:]], dim=0)
+            end = torch.cat([arm_end, end[na:]], dim=0)
+        # (numpy normalises each product on the way; products of unit quaternions stay unit to 1e-16)
+        return self.normalize(torch.cat([upper, lower, end, toes], dim=0))
+
+    def _two_bone(self, a, target, l1, l2, pole) -> tuple[torch.Tensor, torch.Tensor]:
+        """``analytic_ik.two_bone_ik``'s bone directions (n, 3) each."""
+        v = target - a
+        d0 = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+        u = v / torch.clamp_min(d0, 1e-9)
+        d = torch.minimum(torch.maximum(d0, torch.abs(l1 - l2) + 1e-6), l1 + l2 - self.straight_slack)
+        cos_a = torch.clamp((l1 * l1 + d * d - l2 * l2) / (2.0 * l1 * d), -1.0, 1.0)
+        sin_a = torch.sqrt(1.0 - cos_a * cos_a)
+        p = pole - torch.sum(pole * u, dim=-1, keepdim=True) * u
+        pn = torch.linalg.vector_norm(p, dim=-1, keepdim=True)
+        f = self.fallback_pole - torch.sum(self.fallback_pole * u, dim=-1, keepdim=True) * u
+        f = f / torch.clamp_min(torch.linalg.vector_norm(f, dim=-1, keepdim=True), 1e-9)
+        n = torch.where(pn < 1e-4, f, p / torch.clamp_min(pn, 1e-9))
+        mid = a + l1 * (cos_a * u + sin_a * n)
+        u1 = (mid - a) / l1
+        w2 = a + d * u - mid
+        u2 = w2 / torch.clamp_min(torch.linalg.vector_norm(w2, dim=-1, keepdim=True), 1e-9)
+        return u1, u2
+
+    def _share_twist(self, lower, end, bone) -> tuple[torch.Tensor, torch.Tensor]:
+        """``reach._share_twist`` on the arms (n, 4), (n, 4), the hand's bone (n, 3)."""
+        n = torch.linalg.vector_norm(bone, dim=-1, keepdim=True)
+        axis = bone / torch.clamp_min(n, 1e-9)
+        x, v = torch.split(end, [1, 3], dim=-1)
+        y = torch.sum(v * axis, dim=-1, keepdim=True)
+        # atan2 folded into [-90, 90] degrees (the twist the short way round) is atan(y / x)
+        half = _atan(y / torch.where(x == 0.0, torch.full_like(x, 1e-300), x))
+        part = torch.where(n < 1e-9, torch.zeros_like(half), self.share * half)
+        t = torch.cat([torch.cos(part), torch.sin(part) * axis], dim=-1)
+        return self.mul(lower, t), self.mul(t, end, sa="sa_conj")
