@@ -176,3 +176,27 @@ def test_bvh_out_round_trip(tmp_path):
 
 
 # --------------------------------------------------------------------------- the command
+
+
+class _FlippingIK(IKPoseEngine):
+    """The IK engine, its answer negated on every other tick (the same rotations: q and -q)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.n = 0
+
+    def infer(self, sparse_pos, sparse_rot):
+        self.n += 1
+        local = super().infer(sparse_pos, sparse_rot)
+        return -local if self.n % 2 else local
+
+
+def test_the_stream_keeps_one_hemisphere_from_tick_to_tick():
+    b, cal = _calibrated_walk()
+    d = Daemon(b, cal, _FlippingIK(), [], paced=False)
+    frames = []
+    d.on_tick = lambda r: frames.append(r.frame.local_rotations.copy()) if r.frame is not None else None
+    d.run(max_ticks=200)
+    q = np.array(frames)
+    assert len(q) > 150
+    assert (np.einsum("tij,tij->ti", q[1:], q[:-1]) >= 0).all()

@@ -223,6 +223,10 @@ class Daemon:
             except Exception as e:  # the body must not stop on a numerical corner case: the last good pose
                 self._report_bad("post", f"the reach step failed ({type(e).__name__}: {e}); holding the last pose")
                 local = None
+        if local is not None and self._last_local is not None:
+            # one hemisphere from tick to tick (quat.align_hemisphere), whichever path made this pose:
+            # a receiver that interpolates quaternions must not see q turn into -q
+            local = local * np.where(np.einsum("ij,ij->i", local, self._last_local) < 0.0, -1.0, 1.0)[:, None]
 
         frame: BodyFrame | None
         if local is None:
