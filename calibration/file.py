@@ -3,7 +3,7 @@
 ::
 
     format: sparseposer-calibration
-    version: 1
+    version: 2
     created: '2025-01-01T12:00:00+00:00'
     skeleton:
       joints: [Hips, Spine, ...]        # must be the canonical JOINT_NAMES, in order
@@ -30,6 +30,7 @@ per-user configuration folder (:func:`default_calibration_path`).
 from __future__ import annotations
 
 import datetime
+import logging
 import math
 import os
 import sys
@@ -48,11 +49,14 @@ from tracker_daemon.files.yaml_loader import (
     error_line,
     load_yaml,
 )
+from tracker_daemon.kinematics import quat
 from tracker_daemon.kinematics.skeleton import JOINT_NAMES, PARENTS, Skeleton
 from tracker_daemon.tracking.sensors import BY_ROLE, Role
 
+log = logging.getLogger(__name__)
+
 FORMAT = "sparseposer-calibration"
-VERSION = 1
+VERSION = 2  # 2: the T-pose's feet stand flat (skeleton.TPOSE_LOCAL); 1: level feet, read and upgraded
 CALIBRATION_NAME = "calibration.yaml"
 
 
@@ -176,7 +180,7 @@ def load_calibration(path: str | Path) -> Calibration:
     v = doc.get("version")
     if isinstance(v, bool) or not isinstance(v, int):
         raise CalibrationFileError(path, "version", f"must be an integer, found {v!r}")
-    if v != VERSION:
+    if v not in (1, VERSION):
         raise CalibrationFileError(
             path, "version", f"version {v} is not supported (this daemon reads version {VERSION}): calibrate again"
         )
@@ -246,6 +250,10 @@ def load_calibration(path: str | Path) -> Calibration:
             role=role, serial=serial, device_class=str(d.get("class", "")), joint=joint,
             translation=t, rotation=q / nq, pivot=pivot,
         )
+    if v == 1:
+        _upgrade_feet(devices, skeleton)
+        log.info("%s: a version-1 calibration (level T-pose feet): its foot offsets read as the flat-foot "
+                 "T-pose's (the same devices, the same T-pose); written as version 2 when next saved", path)
     warnings = doc.get("warnings") or []
     if not isinstance(warnings, list):
         warnings = [warnings]  # a hand-edited single warning
@@ -253,3 +261,20 @@ def load_calibration(path: str | Path) -> Calibration:
         skeleton=skeleton, devices=devices, dimensions=dims, root=root, yaw_deg=float(yaw),
         created=str(doc.get("created", "")), warnings=[str(w) for w in warnings], source=str(path),
     )
+
+
+def _upgrade_feet(devices: dict[Role, DeviceOffset], skeleton: Skeleton) -> None:
+    """A version-1 file's foot offsets, as version 2's calibration would have solved them from the same
+    T-pose: its level-foot Toes joint (the offsets summed, every frame the facing frame) there becomes the
+    flat-foot one (``Skeleton.tpose``), i.e. offset q -> q T and t -> t + q (p_flat - p_level), with T the
+    flat Toes joint's rotation and p its position, both in the facing frame (yaw cancels: q = R_dev^-1 R_yaw)."""
+    pos, rot = skeleton.tpose()
+    level = np.zeros_like(pos)
+    for j, p in enumerate(skeleton.parents):
+        if p >= 0:
+            level[j] = level[p] + skeleton.offsets[j]
+    for role in (Role.LEFT_FOOT, Role.RIGHT_FOOT):
+        d = devices[role]
+        j = BY_ROLE[role].joint_index
+        d.translation = d.translation + quat.rotate(d.rotation, pos[j] - level[j])
+        d.rotation = quat.normalize(quat.mul(d.rotation, rot[j]))

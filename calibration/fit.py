@@ -62,8 +62,11 @@ HMD_YAW_SIGMA_DEG = 2.0
 FLAG_SIGMA_M = 1e-4  # --height / --arm-span: as good as exact
 PIVOT_SIGMA_M = 0.004  # a measured pivot's mount, per axis
 
-# Typical mounts: where a device sits in its joint's frame (T-pose: +X the avatar's left, +Y up, +Z forward),
-# mean and spread (m). Left/right mirror in x.
+# Typical mounts: where a device sits relative to its joint at the T-pose, in the facing frame (+X the avatar's
+# left, +Y up, +Z forward), mean and spread (m). Left/right mirror in x. The foot trackers' mean is an instep
+# mount (about 9 cm above the floor, the Toes joint being near it in the flat-foot T-pose); trackers strapped
+# to the ankle sit some 7 cm higher and farther back, hence the wide vertical and forward spread: the floor,
+# the pelvis tracker and the headset, not the foot trackers' height, decide the legs.
 MOUNT_MEAN: dict[Role, np.ndarray] = {
     Role.HEAD: np.array([0.0, 0.075, 0.10]),
     Role.LEFT_HAND: np.array([0.075, -0.032, 0.009]),
@@ -77,8 +80,8 @@ MOUNT_SIGMA: dict[Role, np.ndarray] = {
     Role.LEFT_HAND: np.array([0.019, 0.015, 0.022]),
     Role.RIGHT_HAND: np.array([0.019, 0.015, 0.022]),
     Role.HIPS: np.array([0.012, 0.023, 0.015]),
-    Role.LEFT_FOOT: np.array([0.012, 0.012, 0.013]),
-    Role.RIGHT_FOOT: np.array([0.012, 0.012, 0.013]),
+    Role.LEFT_FOOT: np.array([0.012, 0.035, 0.03]),
+    Role.RIGHT_FOOT: np.array([0.012, 0.035, 0.03]),
 }
 
 # Which offsets each scale multiplies: arms (upper arm + forearm) by a, legs (thigh + shank) by l, the rest by s.

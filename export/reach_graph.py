@@ -29,7 +29,13 @@ import torch
 import torch.nn as nn
 
 from export.tick_graph import product_matrices
-from tracker_daemon.engines.reach import JOINTS_OF_SENSOR, SPINE, SPINE_SHARE, limbs
+from tracker_daemon.engines.reach import (
+    JOINTS_OF_SENSOR,
+    SPINE,
+    SPINE_SHARE,
+    TWIST_TAPER_FROM,
+    limbs,
+)
 from tracker_daemon.kinematics.skeleton import JOINT_INDEX, N_JOINTS, PARENTS
 from tracker_daemon.tracking.sensors import HEAD, N_SENSORS
 
@@ -327,6 +333,8 @@ class ReachGraph(nn.Module):
         y = torch.sum(v * axis, dim=-1, keepdim=True)
         # atan2 folded into [-90, 90] degrees (the twist the short way round) is atan(y / x)
         half = _atan(y / torch.where(x == 0.0, torch.full_like(x, 1e-300), x))
-        part = torch.where(n < 1e-9, torch.zeros_like(half), self.share * half)
+        # reach.twist_taper: the share fades out between 120 and 180 degrees of twist
+        u = torch.clamp((torch.abs(half) - TWIST_TAPER_FROM) / (np.pi / 2.0 - TWIST_TAPER_FROM), 0.0, 1.0)
+        part = torch.where(n < 1e-9, torch.zeros_like(half), self.share * (1.0 - u * u * (3.0 - 2.0 * u)) * half)
         t = torch.cat([torch.cos(part), torch.sin(part) * axis], dim=-1)
         return self.mul(lower, t), self.mul(t, end, sa="sa_conj")

@@ -376,8 +376,8 @@ def test_bad_calibration_files(synth_logs, tmp_path):
     good = write_calibration(cal, tmp_path / "good.yaml")
     doc = yaml.safe_load(good.read_text())
     cases = []
-    d = copy.deepcopy(doc); d["version"] = 2
-    cases.append((d, r"v2\.yaml: version: version 2 is not supported"))
+    d = copy.deepcopy(doc); d["version"] = 3
+    cases.append((d, r"v2\.yaml: version: version 3 is not supported"))
     d = copy.deepcopy(doc); d["skeleton"]["joints"] = [n.lower() for n in d["skeleton"]["joints"]]
     cases.append((d, r"skeleton\.joints: made for another skeleton"))
     d = copy.deepcopy(doc); del d["devices"]["LeftFoot"]
@@ -461,3 +461,31 @@ def test_cli_rejects_bad_numbers_in_one_line(synth_logs, tmp_path, capsys):
     with pytest.raises(ValueError, match="SessionConfig.window_s"):
         SessionConfig(window_s=0.0)
 
+
+
+def test_a_version_1_file_reads_as_the_flat_foot_calibration_of_the_same_t_pose(synth_logs, tmp_path):
+    """Version 1 solved the foot offsets against a level foot (the Toes joint at the summed offsets, in
+    the facing frame); read back, they are what this version solves from the same devices."""
+    res = calibrate(read_poselog(synth_logs[0][0]).frames[:150])
+    cal = res.to_calibration()
+    doc = yaml.safe_load(write_calibration(cal, tmp_path / "v2.yaml").read_text())
+    yaw = quat.from_yaw(np.array(res.yaw))
+    for role in (Role.LEFT_FOOT, Role.RIGHT_FOOT):
+        j = BY_ROLE[role].joint_index
+        chain, k = [], j
+        while k > 0:
+            chain.append(k)
+            k = int(res.skeleton.parents[k])
+        level = res.root + quat.rotate(yaw, res.skeleton.offsets[chain].sum(axis=0))  # the level foot's Toes
+        dev = res.roles[role]
+        q1 = quat.mul(quat.conj(dev.rotation), yaw)
+        t1 = quat.rotate(quat.conj(dev.rotation), level - dev.position)
+        doc["devices"][str(role)]["translation"] = [float(x) for x in t1]
+        doc["devices"][str(role)]["rotation"] = [float(x) for x in (q1 if q1[0] >= 0 else -q1)]
+    doc["version"] = 1
+    old = load_calibration(_write_doc(tmp_path / "v1.yaml", doc))
+    for role in (Role.LEFT_FOOT, Role.RIGHT_FOOT):
+        a, b = old.devices[role], cal.devices[role]
+        np.testing.assert_allclose(a.translation, b.translation, atol=1e-6)
+        assert np.degrees(quat.angle_between(a.rotation, b.rotation)) < 1e-4
+        assert np.linalg.norm(a.translation - np.asarray(doc["devices"][str(role)]["translation"])) > 0.03

@@ -74,13 +74,13 @@ def test_refuses_wrong_sparse_joints_format_and_skeleton(onnx_model, tmp_path):
     path = _copy_with(onnx_model, tmp_path, sparse_joints=[0, 16, 20, 4, 8, 11])
     assert _refusal(path) == ("sparseposer.onnx: metadata field 'sparse_joints' expected [0, 16, 20, 4, 8, 12], "
                               "found [0, 16, 20, 4, 8, 11]")
-    path = _copy_with(onnx_model, tmp_path, format_version="3")
+    path = _copy_with(onnx_model, tmp_path, format_version="4")
     msg = _refusal(path)
-    assert msg == ("sparseposer.onnx: metadata field 'format_version' expected one of 2, found 3 "
+    assert msg == ("sparseposer.onnx: metadata field 'format_version' expected one of 2, 3, found 4 "
                    "(unknown format version)")
     path = _copy_with(onnx_model, tmp_path, format_version="1")  # an export from before the tick graph
-    assert _refusal(path) == ("sparseposer.onnx: metadata field 'format_version' expected one of 2, found 1 (an export "
-                              "of an older version: re-export the checkpoint with sparseposer-export)")
+    assert _refusal(path) == ("sparseposer.onnx: metadata field 'format_version' expected one of 2, 3, found 1 (an "
+                              "export of an older version: re-export the checkpoint with sparseposer-export)")
     parents = list(range(-1, 20))
     path = _copy_with(onnx_model, tmp_path, parents=parents)
     assert "metadata field 'parents' expected 2 at joint 5, found 4" in _refusal(path)

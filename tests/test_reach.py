@@ -162,3 +162,21 @@ def test_apply_is_the_weights_update_then_the_solve():
         np.testing.assert_array_equal(b.solve(net, ROOT, tp, tq, w), want)
     assert b.solve(net, ROOT, tp, tq, np.zeros(6)) is net  # nothing to do: the network's pose itself
     assert a.settings() == {"legs": True, "head_passes": 3, "twist_share": 0.5}
+
+
+def test_the_forearm_never_turns_over_as_the_controller_rolls_through_a_half_turn():
+    net = _pose(5)
+    tp, tq0 = _targets(net, 0.05, 6)
+    hand, lower = J["LeftHand"], J["LeftLowerArm"]
+    k = list(SPARSE_JOINTS).index(hand)
+    _, rot0 = forward_kinematics_frame(net, ROOT, REFERENCE_OFFSETS)
+    axis = quat.rotate(rot0[J["LeftLowerArm"]], REFERENCE_OFFSETS[hand])
+    axis /= np.linalg.norm(axis)
+    prev = None
+    for roll in np.arange(-300.0, 300.0, 1.0):  # through both half turns of the wrist's twist
+        tq = tq0.copy()
+        tq[k] = quat.normalize(quat.mul(quat.from_axis_angle(axis, np.radians(roll)), tq0[k]))
+        out = ReachStep(REFERENCE_OFFSETS).apply(net, ROOT, tp, tq, np.ones(6, dtype=bool))
+        if prev is not None:  # one degree of controller roll moves the forearm by about half a degree, never more
+            assert np.degrees(quat.angle_between(out[lower], prev)) < 2.0, roll
+        prev = out[lower]

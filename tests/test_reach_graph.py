@@ -279,3 +279,23 @@ def test_metadata_reach_field(reach_model):
     props["reach"] = "[1]"
     with pytest.raises(mm.MetadataError, match="reach"):
         mm.ModelMetadata.from_props(props, "bad")
+
+
+class _Counting(OnnxPoseEngine):
+    """The ONNX engine, counting the calls that ask the graph for the reach."""
+
+    reach_calls = 0
+
+    def infer_reach(self, sparse_pos, sparse_rot, reach_weight):
+        self.reach_calls += 1
+        return super().infer_reach(sparse_pos, sparse_rot, reach_weight)
+
+
+def test_the_graph_is_asked_for_the_reach_only_on_ticks_that_use_it(reach_model):
+    """Where the tracking state steadies the network's pose (a device not tracking, or let go after it),
+    the numpy solve runs after it: the graph must not have solved the reach for nothing on those ticks."""
+    out, _ = reach_model
+    eng = _Counting(out)
+    d, frames = _replay(eng)
+    assert 0 < d.reach_graph_ticks < len(frames)  # the log's short losses take the numpy path
+    assert eng.reach_calls == d.reach_graph_ticks

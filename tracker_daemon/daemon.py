@@ -83,6 +83,12 @@ def validate_frame(frame: BodyFrame) -> str | None:
     return None
 
 
+def _unit_rows(q: np.ndarray) -> bool:
+    """Every row finite and far from zero length (a degenerate solve gives zeros, not NaN)."""
+    n = np.einsum("ij,ij->i", q, q)
+    return bool(np.isfinite(n).all() and n.min() > 1e-12)
+
+
 def _beyond(a: np.ndarray, limit: float) -> bool:
     """Some |value| > limit (the values are finite: the largest one tells)."""
     a = np.abs(a)
@@ -193,7 +199,9 @@ class Daemon:
             weight = self.reach.update(np.fromiter((s == TrackingStatus.OK for s in self.tracking.states), bool,
                                                    len(fed_p)))
         try:
-            if self.reach_in_graph:  # the network and the reach (on the window's last frame: fed_p, fed_q)
+            # the network and the reach (on the window's last frame: fed_p, fed_q) in one call, unless
+            # the tracking state will steady the network's pose first: then the reach is numpy's, after it
+            if self.reach_in_graph and not self.tracking.may_steady(self._last_local):
                 local, reached = self.engine.infer_reach(wp, wq, weight)
             else:
                 local = self.engine.infer(wp, wq)
@@ -213,7 +221,7 @@ class Daemon:
                 if self.reach is None:
                     local = steadied
                 elif reached is not None and intact and (steadied is local or np.array_equal(steadied, local)) \
-                        and np.isfinite(reached).all():
+                        and _unit_rows(reached):
                     # the graph reached from the network's pose itself: right whenever steady left it as it
                     # was (every sensor tracking and let go); otherwise the numpy solve from the steadied one
                     local = reached / np.linalg.norm(reached, axis=-1, keepdims=True)

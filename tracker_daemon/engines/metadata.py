@@ -32,8 +32,9 @@ Three graphs make one model (see ``benchmarks/inference.md``):
   the learned IK, ``generator_dq`` before it; B symbolic (``batch`` "dynamic"), in
   groups of K windows of one moment, element k of a group giving its frame W-1-k.
 
-Format version 2 is the one with the tick graph; version-1 files (the network as the
-real-time graph) are refused: re-export the checkpoint with ``sparseposer-export``.
+Format version 2 is the one with the tick graph, 3 the one whose tick graph may carry the reach
+step (both read); version-1 files (the network as the real-time graph) are refused: re-export the
+checkpoint with ``sparseposer-export``.
 """
 from __future__ import annotations
 
@@ -51,8 +52,10 @@ from tracker_daemon.kinematics.skeleton import (
 )
 
 FORMAT = "sparseposer-onnx"
-FORMAT_VERSION = 2
-SUPPORTED_FORMAT_VERSIONS = (2,)
+# 3: the tick graph may carry the reach step (input reach_weight, metadata field reach); 2: without it
+# (still read: the daemon runs the reach in numpy after it); 1: the network as the real-time graph (refused)
+FORMAT_VERSION = 3
+SUPPORTED_FORMAT_VERSIONS = (2, 3)
 
 GRAPH_REALTIME = "realtime"
 GRAPH_STATIC = "static_encoder"

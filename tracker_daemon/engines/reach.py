@@ -185,6 +185,19 @@ class ReachStep:
             _share_twist(local, limb.lower, limb.end, o[limb.end], self.twist_share)
 
 
+# Near a half turn the twist's short way round flips side (+180 is -180): the share tapers to nothing
+# between 120 and 180 degrees of twist (the forearm turns back at most 1.6 degrees per degree of roll
+# there), so it never turns over in one tick. Forearms rarely twist that far: pronation to supination
+# spans about 180 degrees in all.
+TWIST_TAPER_FROM = np.radians(120.0) / 2.0  # as a half angle
+
+
+def twist_taper(half: float) -> float:
+    """1 up to ``TWIST_TAPER_FROM`` (half the twist angle, radians), smoothstep down to 0 at pi/2."""
+    u = min(max((half - TWIST_TAPER_FROM) / (np.pi / 2.0 - TWIST_TAPER_FROM), 0.0), 1.0)
+    return 1.0 - u * u * (3.0 - 2.0 * u)
+
+
 def _share_twist(local: np.ndarray, lower: int, end: int, bone: np.ndarray, share: float) -> None:
     """Move ``share`` of the end joint's twist about the bone (its offset in the lower joint's
     frame) into the lower joint: L_lower T, T^-1 L_end with T that part of the twist about
@@ -199,7 +212,7 @@ def _share_twist(local: np.ndarray, lower: int, end: int, bone: np.ndarray, shar
         half -= np.pi
     elif half < -np.pi / 2:
         half += np.pi
-    part = share * half
+    part = share * twist_taper(abs(half)) * half
     t = np.array([np.cos(part), *(np.sin(part) * axis)])
     local[lower] = quat.normalize(quat.mul(local[lower], t))
     local[end] = quat.normalize(quat.mul(quat.conj(t), q))

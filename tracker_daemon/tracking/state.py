@@ -3,12 +3,10 @@
 The calibration stage only measures (``valid`` per sensor, NaN where not). Everything a
 lost device does is decided here:
 
-0. **Gate**: a measured pose is believed only if it passes :mod:`tracker_daemon.tracking.gate`
-   (finite, a rotation, in the room, on the body, humanly fast). Each believed pose is kept on the quaternion hemisphere of the
-   sensor's previous one (continuous inputs, as the model was trained).
-1. **Hold** (lost for less than ``hold_s``, default 0.5 s): the joint stays at its last
-   good pose, frozen in the world. SparsePoser was trained on exactly this (a frozen
-   sensor for up to 30 frames, ``model/data.py``), so the network fills the gap well.
+0. **Gate**: a measured pose is believed only if it passes :mod:`tracker_daemon.tracking.gate` (finite, a rotation,
+   in the room, on the body, humanly fast), kept on the hemisphere of the sensor's previous one.
+1. **Hold** (lost for less than ``hold_s``, default 0.5 s): the last motion carried on for ``predict_s``,
+   then (policy ``follow``) riding with its anchor as below, else frozen in the world.
 2. **Lost** (``age >= hold_s``): said ONCE (a logging warning per loss episode; repeats
    of a flapping device within ``warn_interval_s`` are counted, not logged), and the
    avatar is kept stable. Policy ``follow`` (default): from that moment the joint rides
@@ -23,13 +21,11 @@ lost device does is decided here:
    ``blend_frames`` frames, or longer (up to ``max_blend_frames``) where the difference is
    large, so that the fade never adds more than ``max_blend_speed_m`` /
    ``max_blend_speed_deg`` per frame: nothing jumps.
-4. **Steady limbs**: while a sensor is not tracking, the engine's rotations of the joints
-   it drives go through a low-pass (:meth:`TrackingState.steady`): a network asked about
-   a frozen or guessed sensor may twitch; the avatar must not.
+4. **Steady limbs**: while a sensor is not tracking, the engine's rotations of the joints it drives go
+   through a low-pass (:meth:`TrackingState.steady`): a network asked about a guessed sensor may twitch.
 
-A device never seen since start ("missing") sits at its calibrated T-pose place
-relative to its anchor, and is announced once. Nothing here produces NaN: every fed
-pose passed the gate or is a blend of ones that did.
+A device never seen since start ("missing") sits at its calibrated T-pose place relative to its anchor,
+announced once. Nothing here produces NaN: every fed pose passed the gate or is a blend of ones that did.
 """
 from __future__ import annotations
 
@@ -205,6 +201,11 @@ class TrackingState:
             "rejected_poses": self.gate.summary(SHORT_NAMES),
             "flickering_devices": [SHORT_NAMES[k] for k in np.flatnonzero(self._flicker_reported)],
         }
+
+    def may_steady(self, last_local: np.ndarray | None) -> bool:
+        """Whether :meth:`steady` may change the engine's pose this tick (False: it returns it as it is)."""
+        idle = self._steady_idle and all(s == OK for s in self.states)
+        return not idle and last_local is not None and self.lost_smoothing < 1.0
 
     def steady(self, local: np.ndarray, last_local: np.ndarray | None) -> np.ndarray:
         """The engine's local rotations (J, 4), with the limbs of not-tracking sensors
