@@ -269,10 +269,7 @@ def _upgrade_feet(devices: dict[Role, DeviceOffset], skeleton: Skeleton) -> None
     flat-foot one (``Skeleton.tpose``), i.e. offset q -> q T and t -> t + q (p_flat - p_level), with T the
     flat Toes joint's rotation and p its position, both in the facing frame (yaw cancels: q = R_dev^-1 R_yaw)."""
     pos, rot = skeleton.tpose()
-    level = np.zeros_like(pos)
-    for j, p in enumerate(skeleton.parents):
-        if p >= 0:
-            level[j] = level[p] + skeleton.offsets[j]
+    level = skeleton.rest_positions()
     for role in (Role.LEFT_FOOT, Role.RIGHT_FOOT):
         d = devices[role]
         j = BY_ROLE[role].joint_index

@@ -27,6 +27,7 @@ from model.report import format_table, write_report
 from model.split import DEFAULT_VAL_STYLES, SPLITS, make_split, parse_styles, style_of
 from tracker_daemon.engines import analytic_ik
 from tracker_daemon.engines.onnx_engine import OnnxPoseEngine
+from tracker_daemon.engines.reach import ReachStep
 from tracker_daemon.files.atomic import write_atomic
 from tracker_daemon.kinematics import fk, quat
 from tracker_daemon.kinematics.skeleton import PARENTS, SPARSE_JOINTS
@@ -37,7 +38,7 @@ from tracker_daemon.paths import DEFAULT_MODEL_DIR
 log = logging.getLogger(__name__)
 
 Method = Callable[[CanonicalMotion], "tuple[np.ndarray, np.ndarray]"]
-METHODS = ("learned", "generator", "ik")
+METHODS = ("learned", "generator", "ik", "reach")
 DEFAULT_MODEL = DEFAULT_MODEL_DIR
 
 
@@ -174,6 +175,22 @@ def _torch_method(model_path: Path, mode: str, future: int, phases: int | None =
 _SHARED: dict = {}
 
 
+def reach_method(base: Method) -> Method:
+    """``base`` followed by the daemon's reach step (``tracker_daemon/engines/reach.py``) on every frame,
+    every sensor tracking: the hands, feet and head on the sparse input's joints, as the daemon puts
+    them on the devices'. The product's chain on mocap input (the paper's method is ``learned``)."""
+
+    def method(motion: CanonicalMotion) -> tuple[np.ndarray, np.ndarray]:
+        local, root = base(motion)
+        sp, sr = sparse_input(motion)
+        step = ReachStep(np.asarray(motion.offsets, dtype=float))
+        weight = np.ones(len(SPARSE_JOINTS))
+        out = np.array([step.solve(local[t], sp[t, 0], sp[t], sr[t], weight) for t in range(len(local))])
+        return quat.unroll(out, axis=0), root
+
+    return method
+
+
 def get_methods(names: list[str], model_path: str | Path = DEFAULT_MODEL, future: int = 0,
                 phases: int | None = None) -> dict[str, Method]:
     """``phases``: the learned methods' shift-ensemble phases (None: the model's own)."""
@@ -183,6 +200,8 @@ def get_methods(names: list[str], model_path: str | Path = DEFAULT_MODEL, future
             out[n] = analytic_ik.ik_method()
         elif n in ("learned", "generator"):
             out[n] = load_model_method(model_path, n, future, phases)
+        elif n == "reach":  # what the daemon streams: the learned method, then the reach step
+            out[n] = reach_method(load_model_method(model_path, "learned", future, phases))
         else:
             raise ValueError(f"unknown method {n!r}; choose from {', '.join(METHODS)}")
     return out
@@ -304,7 +323,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--joint-map", type=Path, default=None,
                    help="joint map YAML (joint names, unit, axes) where the automatic match needs help; default: "
                         "joints, rest pose and unit found from each file (docs/your-own-mocap.md)")
-    p.add_argument("--method", default="learned,generator,ik", help="comma-separated: learned, generator, ik")
+    p.add_argument("--method", default="learned,generator,ik",
+                   help="comma-separated: learned, generator, ik, reach (learned + the daemon's reach step)")
     p.add_argument("--future", type=int, default=0, help="future frames the learned methods may see (offline)")
     p.add_argument("--phases", type=int, default=None,
                    help="shift-ensemble phases of the learned methods (default: the model's; 1 is the paper's "

@@ -122,7 +122,7 @@ def express(motion: CanonicalMotion, rig: Rig, path: Path) -> Path:
     # A Z-up rig stands along Z in its zero pose: its axes are the file world's.
     F = {n: quat.mul(quat.conj(W), q) for n, q in F0.items()}
     pos, rot = motion.world()
-    tpose = Skeleton(offsets=motion.offsets).tpose_positions()
+    tpose = Skeleton(offsets=motion.offsets).rest_positions()  # the zero-rotation pose the BVH's offsets draw
     T = motion.n_frames
     t = np.arange(T) / motion.fps
 

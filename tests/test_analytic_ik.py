@@ -179,12 +179,15 @@ def test_frame_solver_is_the_vectorised_solve(motions):
 
 def test_ik_engine_solves_the_windows_last_frame(motions):
     from tracker_daemon.engines.ik_engine import IKPoseEngine
+    from tracker_daemon.kinematics.skeleton import JOINT_INDEX, TPOSE_LOCAL
 
     m = motions[0]
     gpos, grot = m.world()
     sp, sr = gpos[:, SPARSE_JOINTS], grot[:, SPARSE_JOINTS]
     eng = IKPoseEngine(m.offsets)
-    want, _ = IKBaseline(m.offsets).solve(sp, sr)
+    # the engine's toes rest: the calibration T-pose's flat foot
+    toes_rest = TPOSE_LOCAL[[JOINT_INDEX["LeftToes"], JOINT_INDEX["RightToes"]]]
+    want, _ = IKBaseline(m.offsets, None, toes_rest).solve(sp, sr)
     prev = None
     for t in range(64, 64 + 40):
         local = eng.infer(sp[t - 64 : t], sr[t - 64 : t])

@@ -155,3 +155,13 @@ def test_cli_evaluates_a_splits_validation_by_style(bundled_data_dir, tmp_path, 
     assert "on 1 files" in capsys.readouterr().err
     assert eval_main(["--method", "ik", "--data", str(bundled_data_dir), "--val-styles", "dataset-2_active"]) == 2
     assert eval_main(["--method", "ik", "--data", str(bundled_data_dir), "--split", "style", "--val-styles", "old"]) == 2
+
+
+def test_the_reach_method_is_the_learned_one_with_its_end_effectors_on_the_input(walk_file, tmp_path):
+    """``--method reach``: what the daemon streams on mocap input (the shipped model, then the reach step):
+    the end effectors land on the sparse input's joints; the paper's ``learned`` leaves them near."""
+    out = tmp_path / "m.json"
+    assert eval_main(["--method", "learned,reach", "--data", str(walk_file), "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["reach"]["ee_cm"]["mean"] < 0.3 < doc["learned"]["ee_cm"]["mean"]  # the head: a damped spine solve
+    assert doc["reach"]["pos_cm"]["mean"] < doc["learned"]["pos_cm"]["mean"]

@@ -123,6 +123,15 @@ class Skeleton:
         root at the origin."""
         return self.tpose()[0]
 
+    def rest_positions(self) -> np.ndarray:
+        """World joint positions (J, 3) of the canonical rest (every local rotation identity, the feet
+        level), root at the origin: the offsets summed along each chain."""
+        pos = np.zeros((len(self.names), 3))
+        for j, p in enumerate(self.parents):
+            if p >= 0:
+                pos[j] = pos[p] + self.offsets[j]
+        return pos
+
     def tpose(self) -> tuple[np.ndarray, np.ndarray]:
         """World joint positions (J, 3) and rotations (J, 4) of the T-pose, root at the origin
         facing +Z: the pose the calibration takes the user to stand in."""
