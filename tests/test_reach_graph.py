@@ -8,6 +8,9 @@ import numpy as np
 import onnx
 import pytest
 import torch
+from test_reach import (
+    _pose,  # (the same plausible bent poses as the numpy step's tests)
+)
 
 from export.metadata import read_metadata
 from export.onnx_export import DEFAULT_OPSET, _to_onnx, export_model
@@ -37,16 +40,6 @@ J = JOINT_INDEX
 ROOT = np.array([0.1, 0.95, -0.2])
 MM, DEG = 1.0, 0.05  # the issue's bounds: joint positions and local rotations, graph vs numpy
 INPUTS = ["local", "target_pos", "target_rot", "offsets", "weight"]
-
-
-def _pose(seed: int) -> np.ndarray:
-    """A plausible pose: every joint turned up to ~25 degrees, elbows and knees bent (as tests/test_reach.py)."""
-    rng = np.random.default_rng(seed)
-    q = quat.from_rotvec(rng.normal(0.0, 0.25, (N_JOINTS, 3)))
-    for j, v in ((J["LeftLowerArm"], [0.0, -1.0, 0.0]), (J["RightLowerArm"], [0.0, 1.0, 0.0]),
-                 (J["LeftLowerLeg"], [1.0, 0.0, 0.0]), (J["RightLowerLeg"], [1.0, 0.0, 0.0])):
-        q[j] = quat.normalize(quat.mul(q[j], quat.from_axis_angle(np.array(v), np.radians(60.0))))
-    return q
 
 
 def _targets(local: np.ndarray, nudge: float, seed: int, offsets=REFERENCE_OFFSETS) -> tuple[np.ndarray, np.ndarray]:
