@@ -41,6 +41,10 @@ resume_blend_frames: 10
 # devices are (false: the paper's learned IK alone, for comparison).
 reach: true
 
+# Before the reach, the network's body is steadied from frame to frame (an adaptive low-pass that opens
+# with speed, so fast motion keeps no lag): 0 is off, up to below 1; models exported with it only.
+smoothing: 0.5
+
 # The plausibility gate: a device pose is believed only if its rotation is a rotation and it is
 # within room_m of the tracking-space origin, within body_reach_m of the headset (body devices), and
 # no faster than max_device_speed_m_s from its last believed pose. Anything else counts as lost

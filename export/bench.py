@@ -233,8 +233,9 @@ def run_bench(checkpoint, realtime_path: str | Path, static_path: str | Path, *,
     ones = np.ones(len(SPARSE_JOINTS))
 
     def tick_fn(s):
-        feed = {k: v for k, v in base_feed.items() if k != mm.IN_REACH_WEIGHT}
-        if mm.IN_REACH_WEIGHT in {x.name for x in s.get_inputs()}:
+        wanted = {x.name for x in s.get_inputs()}  # (a variant without the reach has no smoothing either)
+        feed = {k: v for k, v in base_feed.items() if k != mm.IN_REACH_WEIGHT and k in wanted}
+        if mm.IN_REACH_WEIGHT in wanted:
             feed[mm.IN_REACH_WEIGHT] = ones  # every sensor on target (the graph's cost does not depend on it)
 
         def f(i):
@@ -246,7 +247,8 @@ def run_bench(checkpoint, realtime_path: str | Path, static_path: str | Path, *,
 
     net_path = export_network(loaded, Path(work.name) / "network.onnx", phases=K, dynamic_batch=False)
     net = session(net_path)
-    net_feed = {k: v for k, v in base_feed.items() if k not in (mm.IN_OFFSETS, mm.IN_REACH_WEIGHT)}
+    net_feed = {k: v for k, v in base_feed.items()
+                if k not in (mm.IN_OFFSETS, mm.IN_REACH_WEIGHT, mm.IN_SMOOTH_PREV, mm.IN_SMOOTH_ALPHA)}
     net_feed[mm.IN_OFFSETS] = np.repeat(base_feed[mm.IN_OFFSETS], K, axis=0)
 
     def network(i):

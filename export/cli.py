@@ -1,7 +1,7 @@
 """``sparseposer-export``: a trained checkpoint -> the ONNX files the daemon runs (and a benchmark).
 
     sparseposer-export [--checkpoint model/default/checkpoint.pt] [--out model/default/]
-                       [--dynamic-batch] [--no-reach] [--bench] [--json OUT] [--iterations N]
+                       [--dynamic-batch] [--no-reach] [--no-smoothing] [--bench] [--json OUT] [--iterations N]
 
 Writes ``sparseposer.onnx`` (the tick graph: a 64-frame window of the six sparse joints'
 world transforms in, the current frame's local rotations out, with the K shift-ensemble
@@ -43,6 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "plain inference)")
     ap.add_argument("--no-reach", action="store_true",
                     help="leave the reach step out of the tick graph (the daemon then runs it in numpy)")
+    ap.add_argument("--no-smoothing", action="store_true",
+                    help="leave the pose smoothing out of the tick graph (tracker_daemon/engines/smoothing.py)")
     ap.add_argument("--bench", action="store_true", help="benchmark torch eager vs onnxruntime afterwards")
     ap.add_argument("--json", default=None, help="write the benchmark result here (JSON)")
     ap.add_argument("--iterations", type=int, default=2000, help="timed iterations per variant (default 2000)")
@@ -77,7 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_export:
         try:
             res = export_model(loaded, out, dynamic_batch=args.dynamic_batch, opset=args.opset or DEFAULT_OPSET,
-                               last_only=not args.full_window, phases=args.phases, reach=not args.no_reach)
+                               last_only=not args.full_window, phases=args.phases, reach=not args.no_reach,
+                               smoothing=not args.no_smoothing)
         except (RuntimeError, ValueError) as e:
             print(f"sparseposer-export: {e}", file=sys.stderr)
             return 1

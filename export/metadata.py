@@ -40,9 +40,10 @@ def weights_digest(state_dicts) -> str:
 
 
 def metadata_for(loaded, graph: str, *, batch: str = "1", static_graph: str = "", static_outputs=(),
-                 opset: int = 0, producer: str = "", phases: int = 1, reach: dict | None = None) -> ModelMetadata:
-    """The metadata of one exported graph of a :class:`model.checkpoint.Loaded`; ``reach``: the
-    reach step's settings when the tick graph carries it."""
+                 opset: int = 0, producer: str = "", phases: int = 1, reach: dict | None = None,
+                 smoothing: dict | None = None) -> ModelMetadata:
+    """The metadata of one exported graph of a :class:`model.checkpoint.Loaded`; ``reach`` and
+    ``smoothing``: the reach step's and the pose smoothing's settings when the tick graph carries them."""
     norm = {k: np.asarray(v) for k, v in loaded.norm.as_dict().items()}
     digest = weights_digest([loaded.generator.state_dict(), loaded.ik.state_dict(), norm])
     return ModelMetadata(
@@ -64,6 +65,7 @@ def metadata_for(loaded, graph: str, *, batch: str = "1", static_graph: str = ""
         producer=producer,
         phases=int(phases),
         reach=dict(reach or {}),
+        smoothing=dict(smoothing or {}),
         config=loaded.config.to_dict(),
     )
 

@@ -28,11 +28,12 @@ from export.metadata import (
 from export.parity import synthetic_world_windows, verify_parity
 from export.reach_graph import ReachGraph
 from export.reference import prepare
-from export.tick_graph import TickGraph
+from export.tick_graph import SmoothGraph, TickGraph
 from model.checkpoint import Loaded, load_checkpoint
 from model.generator import DQ
 from tracker_daemon.engines import metadata as mm
 from tracker_daemon.engines.reach import ReachStep
+from tracker_daemon.engines.smoothing import OPEN_CHORD
 from tracker_daemon.files.atomic import write_atomic
 from tracker_daemon.kinematics.skeleton import N_JOINTS, REFERENCE_OFFSETS
 
@@ -112,11 +113,12 @@ def export_model(checkpoint: str | Path | Loaded, out_dir: str | Path, *, dynami
                  opset: int = DEFAULT_OPSET, last_only: bool = True, realtime_name: str = mm.REALTIME_FILE,
                  static_name: str = mm.STATIC_FILE, batch_name: str = mm.BATCH_FILE,
                  ort_optimize: bool = True, verify: bool = True, layout: str = "time_major",
-                 phases: int | None = None, reach: bool = True) -> ExportResult:
+                 phases: int | None = None, reach: bool = True, smoothing: bool = True) -> ExportResult:
     """``phases``: shift-ensemble phases of the tick graph (default: the checkpoint's
     ``inference_phases``). ``dynamic_batch``: also the network alone, batch symbolic, in
     groups of K windows of one moment (offline use). ``reach``: the reach step in the tick
-    graph (``export/reach_graph.py``, with ``ReachStep``'s default settings)."""
+    graph (``export/reach_graph.py``, with ``ReachStep``'s default settings); ``smoothing``: the pose
+    smoothing before it (``tracker_daemon/engines/smoothing.py``; only with the reach)."""
     loaded = checkpoint if isinstance(checkpoint, Loaded) else load_checkpoint(checkpoint)
     prepare(loaded)
     out_dir = Path(out_dir)
@@ -128,7 +130,10 @@ def export_model(checkpoint: str | Path | Loaded, out_dir: str | Path, *, dynami
     network = RealtimeGraph(loaded.generator, loaded.ik, loaded.norm, last_only=last_only, layout=layout,
                             phases=K).eval()
     settings = reach_settings() if reach else {}
-    tick = TickGraph(network, ReachGraph(**settings) if reach else None).eval()
+    smoothing = bool(smoothing and reach)
+    smooth_settings = {"open_chord": OPEN_CHORD} if smoothing else {}
+    tick = TickGraph(network, ReachGraph(**settings) if reach else None,
+                     SmoothGraph(OPEN_CHORD) if smoothing else None).eval()
     _, _, offsets = _example_inputs(cfg, batch=1)
     one = offsets[:1].contiguous()  # one skeleton: the static encoder runs once per calibration
     with torch.no_grad():
@@ -144,9 +149,13 @@ def export_model(checkpoint: str | Path | Loaded, out_dir: str | Path, *, dynami
     if reach:
         inputs, names, outputs = (*inputs, torch.full((6,), 0.5, dtype=torch.float64)), names + [mm.IN_REACH_WEIGHT], \
             mm.REACH_TICK_OUTPUTS
+    if smoothing:  # an example where it filters (alpha_min 0.5, a neighbouring pose)
+        prev = torch.zeros(N_JOINTS, 4)
+        prev[:, 0] = 1.0
+        inputs, names = (*inputs, prev, torch.full((1,), 0.5)), names + [mm.IN_SMOOTH_PREV, mm.IN_SMOOTH_ALPHA]
     rt_proto = _to_onnx(tick, (*inputs, *feats), names + s_names, list(outputs), opset)
     rt_meta = metadata_for(loaded, GRAPH_REALTIME, static_graph=static_name, static_outputs=s_names, opset=opset,
-                           producer=producer, phases=K, reach=settings)
+                           producer=producer, phases=K, reach=settings, smoothing=smooth_settings)
     rt_path = finalize(rt_proto, rt_meta, out_dir / realtime_name, ort_optimize)
     res = ExportResult(rt_path, static_path, opset=opset, files=[static_path, rt_path])
     if dynamic_batch:

@@ -17,6 +17,7 @@ from model.checkpoint import Loaded
 from tracker_daemon.engines import metadata as mm
 from tracker_daemon.engines import shift_ensemble
 from tracker_daemon.engines.reach import ReachStep
+from tracker_daemon.engines.smoothing import OPEN_CHORD, smooth
 from tracker_daemon.kinematics import dualquat, fk, quat
 from tracker_daemon.kinematics.skeleton import (
     N_JOINTS,
@@ -82,13 +83,17 @@ def verify_parity(loaded: Loaded, realtime: Path, static: Path, batch: Path | No
     names = [o.name for o in st.get_outputs()]
     out: dict[str, float] = {}
     s = _session(realtime)
-    reach = mm.IN_REACH_WEIGHT in {i.name for i in s.get_inputs()}
+    graph_inputs = {i.name for i in s.get_inputs()}
+    reach = mm.IN_REACH_WEIGHT in graph_inputs
+    smoothing = mm.IN_SMOOTH_PREV in graph_inputs
     err = err_phase = err_in = 0.0
     for i in range(len(pos)):
         feed = {mm.IN_WINDOW_POS: pos[i], mm.IN_WINDOW_ROT: rot[i], mm.IN_OFFSETS: offs[None],
                 **dict(zip(names, feats))}
         if reach:
             feed[mm.IN_REACH_WEIGHT] = np.zeros(6)
+        if smoothing:
+            feed.update(_smoothing_off())
         dq, est, qs = s.run([mm.OUT_DQ, mm.OUT_PHASE_DQ, mm.OUT_Q_SPARSE], feed)
         w = want[i * K : (i + 1) * K]
         blended = shift_ensemble.blend(w.astype(float)) if K > 1 else w[0]
@@ -97,6 +102,8 @@ def verify_parity(loaded: Loaded, realtime: Path, static: Path, batch: Path | No
         err_in = max(err_in, float(np.abs(qs - prepared[i][0]).max()))
     out["realtime"], out["realtime_phases"], out["realtime_input"] = err, err_phase, err_in
     reach_err = reach_parity(s, pos, rot, offs, feats, names) if reach else {}
+    if smoothing:
+        reach_err.update(smoothing_parity(s, pos, rot, offs, feats, names))
     if batch is not None:
         b = _session(batch)
         B = len(q)
@@ -107,11 +114,43 @@ def verify_parity(loaded: Loaded, realtime: Path, static: Path, batch: Path | No
         if not e <= TOLERANCE:
             path = batch if label == "batch" else realtime
             raise RuntimeError(f"{Path(path).name}: onnxruntime vs torch eager max abs {label} error {e:.3g} > 1e-4")
+    if reach_err.get("smoothing", 0.0) > TOLERANCE:
+        raise RuntimeError(f"{Path(realtime).name}: the graph's pose smoothing vs the numpy one: max abs "
+                           f"{reach_err['smoothing']:.3g} > {TOLERANCE}")
     if reach_err and not (reach_err["reach_mm"] <= REACH_TOLERANCE_MM and reach_err["reach_deg"] <= REACH_TOLERANCE_DEG):
         raise RuntimeError(f"{Path(realtime).name}: the graph's reach step vs the numpy one: {reach_err['reach_mm']:.3g} mm, "
                            f"{reach_err['reach_deg']:.3g} deg (more than {REACH_TOLERANCE_MM} mm / {REACH_TOLERANCE_DEG} deg)")
     out.update(reach_err)
     return out
+
+
+def _smoothing_off() -> dict[str, np.ndarray]:
+    prev = np.zeros((N_JOINTS, 4), dtype=np.float32)
+    prev[:, 0] = 1.0
+    return {mm.IN_SMOOTH_PREV: prev, mm.IN_SMOOTH_ALPHA: np.ones(1, dtype=np.float32)}
+
+
+def smoothing_parity(session, pos: np.ndarray, rot: np.ndarray, offsets: np.ndarray, feats, names) -> dict[str, float]:
+    """The tick graph's pose smoothing against ``smoothing.smooth``: each window's network pose
+    filtered from the previous window's (alpha_min 0.5), compared on ``network_local_rotations``
+    (max abs); alpha_min 1 must give the unfiltered pose bit for bit (raises otherwise)."""
+    worst, prev = 0.0, None
+    for i in range(len(pos)):
+        feed = {mm.IN_WINDOW_POS: pos[i], mm.IN_WINDOW_ROT: rot[i], mm.IN_OFFSETS: np.asarray(offsets, np.float32)[None],
+                mm.IN_REACH_WEIGHT: np.zeros(6), **dict(zip(names, feats)), **_smoothing_off()}
+        raw, local = session.run([mm.OUT_NETWORK_LOCAL, mm.OUT_LOCAL], feed)
+        if not np.array_equal(raw, local):
+            raise RuntimeError("smoothing off (alpha_min 1) does not give the network's pose bit for bit")
+        if prev is not None:
+            feed[mm.IN_SMOOTH_PREV] = prev
+            feed[mm.IN_SMOOTH_ALPHA] = np.full(1, 0.5, dtype=np.float32)
+            got = session.run([mm.OUT_NETWORK_LOCAL], feed)[0]
+            want = smooth(prev, raw, 0.5, OPEN_CHORD)
+            worst = max(worst, float(np.abs(got - want).max()))
+            prev = got
+        else:
+            prev = raw
+    return {"smoothing": worst}
 
 
 def reach_parity(session, pos: np.ndarray, rot: np.ndarray, offsets: np.ndarray, feats, names,
@@ -128,6 +167,8 @@ def reach_parity(session, pos: np.ndarray, rot: np.ndarray, offsets: np.ndarray,
     for i in range(len(pos)):
         feed = {mm.IN_WINDOW_POS: pos[i], mm.IN_WINDOW_ROT: rot[i], mm.IN_OFFSETS: np.asarray(offsets, np.float32)[None],
                 **dict(zip(names, feats))}
+        if mm.IN_SMOOTH_PREV in {x.name for x in session.get_inputs()}:
+            feed.update(_smoothing_off())
         for w in (0.0, *weights):
             wv = rng.uniform(0.0, 1.0, 6) if w is None else np.full(6, w)
             feed[mm.IN_REACH_WEIGHT] = wv

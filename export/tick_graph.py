@@ -13,6 +13,9 @@ one ``session.run`` per tick and nothing else of note:
 * back (:class:`BlendBack`): the K estimates blended as dual quaternions
   (``shift_ensemble.blend``) and turned into local rotations
   (``dualquat.local_from_root_space``);
+* optionally the pose smoothing (:class:`SmoothGraph`, the twin of
+  ``tracker_daemon/engines/smoothing.py``) on the network's rotations, from the filter's last
+  output (inputs ``smooth_prev``, ``smooth_alpha_min``), then
 * optionally the reach step (``export/reach_graph.py``, the twin of
   ``tracker_daemon/engines/reach.py``): the hands, feet and head on the window's last frame's
   sensor joints, with the per-sensor weights the daemon eases (input ``reach_weight``).
@@ -214,6 +217,24 @@ class BlendBack(nn.Module):
         return dq, local
 
 
+class SmoothGraph(nn.Module):
+    """``smoothing.smooth`` in float32: local (J, 4), prev (J, 4), alpha_min (1,) -> (J, 4); an
+    alpha_min of 1 or more passes ``local`` through bit for bit (smoothing off, the first tick)."""
+
+    def __init__(self, open_chord: float) -> None:
+        super().__init__()
+        self.open_chord = float(open_chord)
+
+    def forward(self, local: torch.Tensor, prev: torch.Tensor, alpha_min: torch.Tensor) -> torch.Tensor:
+        q = torch.where(torch.sum(local * prev, dim=-1, keepdim=True) < 0.0, -local, local)  # prev's hemisphere
+        chord = torch.linalg.vector_norm(q - prev, dim=-1, keepdim=True)
+        alpha = torch.maximum(torch.clamp_max(alpha_min + (1.0 - alpha_min) * (chord / self.open_chord), 1.0),
+                              alpha_min)
+        out = prev + alpha * (q - prev)
+        out = out / torch.clamp_min(torch.linalg.vector_norm(out, dim=-1, keepdim=True), 1e-12)
+        return torch.where(alpha_min >= 1.0, local, out)
+
+
 class TickGraph(nn.Module):
     """window_pos (W, 6, 3), window_rot (W, 6, 4) float64, offsets (1, J, 3) and the static
     terms -> local_rotations (J, 4), dq (J, 8) (the blend), phase_dq and generator_dq
@@ -223,19 +244,27 @@ class TickGraph(nn.Module):
     With ``reach`` (a :class:`export.reach_graph.ReachGraph`): one more input after the offsets,
     reach_weight (6,) float64, and one more output, network_local_rotations (J, 4), the rotations
     before the reach; local_rotations is the reached pose, on the targets of the window's last
-    frame (what the daemon fed: window_pos[-1], window_rot[-1], the root at window_pos[-1, 0])."""
+    frame (what the daemon fed: window_pos[-1], window_rot[-1], the root at window_pos[-1, 0]).
+    With ``smooth`` (a :class:`SmoothGraph`, only beside the reach): two more inputs after the
+    weights, smooth_prev (J, 4) and smooth_alpha_min (1,) float32; the network's rotations are
+    filtered before the reach, and network_local_rotations is the filtered pose."""
 
-    def __init__(self, network: RealtimeGraph, reach: nn.Module | None = None) -> None:
+    def __init__(self, network: RealtimeGraph, reach: nn.Module | None = None,
+                 smooth: SmoothGraph | None = None) -> None:
         super().__init__()
+        if smooth is not None and reach is None:
+            raise ValueError("tick graph: the pose smoothing comes only with the reach step")
         self.network = network
         self.phases = network.phases
         self.front = PhaseFront(network.window, network.phases)
         self.back = BlendBack(network.phases)
         self.reach = reach
+        self.smooth = smooth
 
     def forward(self, window_pos: torch.Tensor, window_rot: torch.Tensor, offsets: torch.Tensor,
                 *rest: torch.Tensor):
-        weight, static = (rest[0], rest[1:]) if self.reach is not None else (None, rest)
+        own = (self.reach is not None) + 2 * (self.smooth is not None)
+        extra, static = rest[:own], rest[own:]
         q, d = self.front(window_pos, window_rot)
         q, d = q.to(torch.float32), d.to(torch.float32)
         offs = offsets.expand(self.phases, -1, -1)
@@ -243,5 +272,7 @@ class TickGraph(nn.Module):
         dq, local = self.back(est)
         if self.reach is None:
             return local, dq, est, gen, q, d
-        reached = self.reach(local, window_pos[-1], window_rot[-1], offsets[0], weight).to(torch.float32)
+        if self.smooth is not None:
+            local = self.smooth(local, extra[1], extra[2])
+        reached = self.reach(local, window_pos[-1], window_rot[-1], offsets[0], extra[0]).to(torch.float32)
         return reached, dq, est, gen, q, d, local

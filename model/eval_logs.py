@@ -29,6 +29,7 @@ from model import metrics
 from tracker_daemon.app.session import calibrate_from_stream, make_engine
 from tracker_daemon.backends.replay import ReplayBackend
 from tracker_daemon.daemon import Daemon
+from tracker_daemon.engines.smoothing import DEFAULT_SMOOTHING
 from tracker_daemon.files.atomic import write_atomic
 from tracker_daemon.kinematics import quat
 from tracker_daemon.kinematics.skeleton import JOINT_INDEX
@@ -51,7 +52,7 @@ class LogScore:
     per_joint: dict[str, list[float]] = field(default_factory=dict)
 
 
-def _chain(log_path: Path, engine_kind: str, model: Path, reach: bool = True
+def _chain(log_path: Path, engine_kind: str, model: Path, reach: bool = True, smoothing: float | None = None
            ) -> tuple[GroundTruth, dict[str, np.ndarray], Daemon]:
     """Replay one log through the daemon's chain: per sent frame, its GT index, the body, the targets."""
     gt = load_ground_truth(log_path)
@@ -59,7 +60,7 @@ def _chain(log_path: Path, engine_kind: str, model: Path, reach: bool = True
     backend.open()
     calibration, _ = calibrate_from_stream(backend)
     rows: dict[str, list] = {k: [] for k in ("i", "pos", "rot", "local", "root", "target", "valid")}
-    engine = make_engine(engine_kind, model)
+    engine = make_engine(engine_kind, model, smoothing=_smoothing(reach, smoothing))
     daemon = Daemon(backend, calibration, engine, [], paced=False, reach=reach)
 
     def on_tick(r) -> None:
@@ -82,8 +83,15 @@ def _chain(log_path: Path, engine_kind: str, model: Path, reach: bool = True
     return gt, out, daemon
 
 
-def score_log(log_path: Path, engine_kind: str, model: Path = DEFAULT_MODEL_DIR, reach: bool = True) -> LogScore:
-    gt, run, _ = _chain(log_path, engine_kind, model, reach)
+def _smoothing(reach: bool, smoothing: float | None) -> float:
+    """The pose smoothing of a run: as given, else the daemon's default with the reach and none without
+    it (``--reach off``: the paper's chain, the learned IK's pose as it is)."""
+    return float(smoothing) if smoothing is not None else DEFAULT_SMOOTHING if reach else 0.0
+
+
+def score_log(log_path: Path, engine_kind: str, model: Path = DEFAULT_MODEL_DIR, reach: bool = True,
+              smoothing: float | None = None) -> LogScore:
+    gt, run, _ = _chain(log_path, engine_kind, model, reach, smoothing)
     idx = run["i"]
     motion = idx >= gt.motion_start
     gpos, grot = gt.positions[idx], gt.rotations[idx]
@@ -114,7 +122,10 @@ def score_log(log_path: Path, engine_kind: str, model: Path = DEFAULT_MODEL_DIR,
         "loss_windows_cm": float(frame_err[in_loss].mean()) if in_loss.any() else float("nan"),
         "first_second_cm": float(frame_err[:FIRST_SECOND].mean()),
     })
-    return LogScore(str(log_path), engine_kind if reach else f"{engine_kind} (reach off)", v, {k: [float(x) for x in a] for k, a in m.per_joint.items()})
+    label = engine_kind if reach else f"{engine_kind} (reach off)"
+    if engine_kind == "onnx" and smoothing is not None and smoothing != _smoothing(reach, None):
+        label += f" (smoothing {smoothing:g})"
+    return LogScore(str(log_path), label, v, {k: [float(x) for x in a] for k, a in m.per_joint.items()})
 
 
 COLUMNS = ("joint_cm", "worst_frame_cm", "hands_cm", "head_cm", "hands_to_target_cm", "head_to_target_cm",
@@ -136,6 +147,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--model", type=Path, default=DEFAULT_MODEL_DIR, help="ONNX model folder (default model/default/)")
     p.add_argument("--reach", choices=("on", "off"), default="on",
                    help="the reach step after the engine (off: the paper's learned IK alone; default on)")
+    p.add_argument("--smoothing", type=float, default=None, metavar="S",
+                   help=f"the pose smoothing before the reach, 0 (off) to below 1 (default {DEFAULT_SMOOTHING} with "
+                        "the reach, 0 without it)")
     p.add_argument("--json", type=Path, default=None, help="write the scores here")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -144,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     for i, lp in enumerate(args.logs):
         for e in engines:
             print(f"[{i + 1}/{len(args.logs)}] {lp.name} {e} ...", flush=True)
-            scores.append(score_log(lp, e, args.model, reach=args.reach == "on"))
+            scores.append(score_log(lp, e, args.model, reach=args.reach == "on", smoothing=args.smoothing))
     print(format_scores(scores))
     if args.json:
         write_atomic(args.json, json.dumps([s.__dict__ for s in scores], indent=2) + "\n")

@@ -28,6 +28,7 @@ from model.split import DEFAULT_VAL_STYLES, SPLITS, make_split, parse_styles, st
 from tracker_daemon.engines import analytic_ik
 from tracker_daemon.engines.onnx_engine import OnnxPoseEngine
 from tracker_daemon.engines.reach import ReachStep
+from tracker_daemon.engines.smoothing import DEFAULT_SMOOTHING, min_alpha, smooth
 from tracker_daemon.files.atomic import write_atomic
 from tracker_daemon.kinematics import fk, quat
 from tracker_daemon.kinematics.skeleton import PARENTS, SPARSE_JOINTS
@@ -175,18 +176,23 @@ def _torch_method(model_path: Path, mode: str, future: int, phases: int | None =
 _SHARED: dict = {}
 
 
-def reach_method(base: Method) -> Method:
-    """``base`` followed by the daemon's reach step (``tracker_daemon/engines/reach.py``) on every frame,
-    every sensor tracking: the hands, feet and head on the sparse input's joints, as the daemon puts
-    them on the devices'. The product's chain on mocap input (the paper's method is ``learned``)."""
+def reach_method(base: Method, smoothing: float = DEFAULT_SMOOTHING) -> Method:
+    """``base`` followed by the daemon's pose smoothing (``tracker_daemon/engines/smoothing.py``, from
+    frame to frame; 0: none) and its reach step (``tracker_daemon/engines/reach.py``) on every frame, every
+    sensor tracking: the hands, feet and head on the sparse input's joints, as the daemon puts them on the
+    devices'. The product's chain on mocap input (the paper's method is ``learned``)."""
+    alpha = min_alpha(smoothing)
 
     def method(motion: CanonicalMotion) -> tuple[np.ndarray, np.ndarray]:
         local, root = base(motion)
         sp, sr = sparse_input(motion)
         step = ReachStep(np.asarray(motion.offsets, dtype=float))
         weight = np.ones(len(SPARSE_JOINTS))
-        out = np.array([step.solve(local[t], sp[t, 0], sp[t], sr[t], weight) for t in range(len(local))])
-        return quat.unroll(out, axis=0), root
+        out, prev = [], None
+        for t in range(len(local)):
+            prev = smooth(prev, local[t], alpha)
+            out.append(step.solve(prev, sp[t, 0], sp[t], sr[t], weight))
+        return quat.unroll(np.array(out), axis=0), root
 
     return method
 
@@ -324,7 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="joint map YAML (joint names, unit, axes) where the automatic match needs help; default: "
                         "joints, rest pose and unit found from each file (docs/your-own-mocap.md)")
     p.add_argument("--method", default="learned,generator,ik",
-                   help="comma-separated: learned, generator, ik, reach (learned + the daemon's reach step)")
+                   help="comma-separated: learned, generator, ik, reach (learned + the daemon's smoothing and reach step)")
     p.add_argument("--future", type=int, default=0, help="future frames the learned methods may see (offline)")
     p.add_argument("--phases", type=int, default=None,
                    help="shift-ensemble phases of the learned methods (default: the model's; 1 is the paper's "

@@ -74,13 +74,18 @@ def test_refuses_wrong_sparse_joints_format_and_skeleton(onnx_model, tmp_path):
     path = _copy_with(onnx_model, tmp_path, sparse_joints=[0, 16, 20, 4, 8, 11])
     assert _refusal(path) == ("sparseposer.onnx: metadata field 'sparse_joints' expected [0, 16, 20, 4, 8, 12], "
                               "found [0, 16, 20, 4, 8, 11]")
-    path = _copy_with(onnx_model, tmp_path, format_version="4")
+    path = _copy_with(onnx_model, tmp_path, format_version="5")
     msg = _refusal(path)
-    assert msg == ("sparseposer.onnx: metadata field 'format_version' expected one of 2, 3, found 4 "
+    assert msg == ("sparseposer.onnx: metadata field 'format_version' expected one of 2, 3, 4, found 5 "
                    "(unknown format version)")
     path = _copy_with(onnx_model, tmp_path, format_version="1")  # an export from before the tick graph
-    assert _refusal(path) == ("sparseposer.onnx: metadata field 'format_version' expected one of 2, 3, found 1 (an "
-                              "export of an older version: re-export the checkpoint with sparseposer-export)")
+    assert _refusal(path) == ("sparseposer.onnx: metadata field 'format_version' expected one of 2, 3, 4, found 1 "
+                              "(an export of an older version: re-export the checkpoint with sparseposer-export)")
+    path = _copy_with(onnx_model, tmp_path, smoothing={"open_chord": 0.05}, reach={})
+    assert _refusal(path) == ("sparseposer.onnx: metadata field 'smoothing' expected {} (the pose smoothing comes "
+                              "only with the reach step in the graph), found {'open_chord': 0.05}")
+    path = _copy_with(onnx_model, tmp_path, smoothing={"open_chord": "wide"})
+    assert _refusal(path) == "sparseposer.onnx: metadata field 'smoothing' expected open_chord in (0, 2], found 'wide'"
     parents = list(range(-1, 20))
     path = _copy_with(onnx_model, tmp_path, parents=parents)
     assert "metadata field 'parents' expected 2 at joint 5, found 4" in _refusal(path)

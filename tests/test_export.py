@@ -175,7 +175,7 @@ def _windows(files, W, per_file=4):
 
 
 def test_parity_onnxruntime_vs_torch_on_real_windows(onnx_model, loaded, walk_file, wave_left_file, varied_file):
-    eng = OnnxPoseEngine(onnx_model["dir"])
+    eng = OnnxPoseEngine(onnx_model["dir"], smoothing=0.0)  # the network's pose (the filter: test_smoothing.py)
     K, W = eng.phases, eng.window
     assert K == loaded.config.inference_phases  # the files carry the checkpoint's inference
     ref = EagerReference(loaded, K)

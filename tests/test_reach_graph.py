@@ -178,7 +178,7 @@ def test_the_export_carries_the_reach_with_its_settings_and_checks_it(reach_mode
 
 def test_the_engine_gives_the_network_pose_and_the_reached_one_in_one_run(reach_model, walk_file):
     out, _ = reach_model
-    eng, plain = OnnxPoseEngine(out), OnnxPoseEngine(out)
+    eng, plain = OnnxPoseEngine(out, smoothing=0.0), OnnxPoseEngine(out, smoothing=0.0)  # (tests/test_smoothing.py)
     m = resample(load_canonical(walk_file), 60.0)
     pos, rot = m.world()
     sp, sr = pos[:, SPARSE_JOINTS], rot[:, SPARSE_JOINTS]

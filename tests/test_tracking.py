@@ -276,3 +276,58 @@ def test_a_glitching_headset_does_not_take_the_body_devices_down_with_it():
     p[3] += [3.0, 0.0, 0.0]  # one frame of a headset 3 m off
     ok = g.check(1 / 60, p, rot, np.ones(6, dtype=bool))
     assert list(ok) == [True, True, True, False, True, True]
+
+
+def _dash_with_a_pelvis_loss(ts: TrackingState, lost=range(30, 38), frames: int = 60):
+    """The body runs +z at 5 m/s and stops dead while the pelvis tracker (index 0) is lost:
+    per frame, the fed pelvis and the true one."""
+    pos, rot = _tpose_sparse()
+    dt = 1 / 60
+    z, fed, truth = 0.0, [], []
+    for i in range(frames):
+        if i < 33:
+            z += 5.0 * dt
+        p = pos.copy()
+        p[:, 2] += z
+        ok = np.ones(6, dtype=bool)
+        if i in lost:
+            ok[0] = False
+            p[0] = np.nan
+        fp, _ = ts.update(i * dt, p, rot, ok)
+        fed.append(fp[0].copy())
+        truth.append(pos[0] + [0.0, 0.0, z])
+    return np.array(fed), np.array(truth)
+
+
+def test_a_lost_pelvis_rides_with_the_headset_from_its_first_lost_frame():
+    # (issue 13: carried on at its last velocity, a pelvis lost as the user stops from a dash ran on
+    # 40-60 cm past the body, and the body went with it)
+    fed, truth = _dash_with_a_pelvis_loss(TrackingState())
+    err = np.linalg.norm(fed - truth, axis=1)
+    assert err[30:38].max() < 1e-6  # the headset moved as the pelvis did: exactly where it is
+    old, truth = _dash_with_a_pelvis_loss(TrackingState(hips_follow_head=False))
+    assert np.linalg.norm(old - truth, axis=1)[30:38].max() > 0.15  # the prediction of before ran on (17 cm)
+
+
+def test_a_returning_device_fades_from_where_its_ride_has_it_now():
+    # the pelvis rides with the headset, which walks on; the pelvis tracker comes back 6 cm from the ride
+    ts = TrackingState()
+    pos, rot = _tpose_sparse()
+    dt = 1 / 60
+    fed = []
+    for i in range(60):
+        p = pos.copy()
+        p[:, 2] += 2.0 * dt * i  # 2 m/s
+        ok = np.ones(6, dtype=bool)
+        if 20 <= i < 30:
+            ok[0] = False
+            p[0] = np.nan
+        elif i >= 30:
+            p[0, 0] += 0.06  # where the tracker says the pelvis is, back
+        fp, _ = ts.update(i * dt, p, rot, ok)
+        fed.append((fp[0].copy(), p[0].copy(), p[3].copy()))
+    ride = fed[29][0] - fed[29][2]  # the pelvis relative to the headset while it rode
+    at_return = fed[30][0] - (fed[30][2] + ride)
+    assert np.linalg.norm(at_return) < 0.021  # from the ride's pose now, a fade step (not a frame of walking behind)
+    off = [np.linalg.norm(f - t) for f, t, _ in fed[30:]]
+    assert all(b <= a + 1e-9 for a, b in zip(off, off[1:])) and off[-1] < 1e-6  # faded out, never back up

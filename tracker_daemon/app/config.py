@@ -20,6 +20,7 @@ import yaml
 
 from calibration.file import default_calibration_path
 from tracker_daemon.backends.factory import BACKENDS
+from tracker_daemon.engines.smoothing import DEFAULT_SMOOTHING
 from tracker_daemon.files.yaml_loader import error_line, load_yaml
 from tracker_daemon.outputs import DEFAULT_PORTS, OUTPUT_ALIASES, output_kinds
 from tracker_daemon.outputs.osc_sender import host_name_problem
@@ -72,6 +73,7 @@ class DaemonConfig:
     resume_blend_frames: int = 10  # a device that comes back is blended in over this many frames
     lost_policy: str = "follow"  # after hold_s: follow (ride with the body) | hold | freeze (whole avatar)
     reach: bool = True  # the reach step: hands, feet and head exactly on their devices (engines/reach.py)
+    smoothing: float = DEFAULT_SMOOTHING  # the network's pose low-passed before the reach, 0 (off) to <1 (engines/smoothing.py)
     # The plausibility gate (tracker_daemon/tracking/gate.py): a device pose outside these is lost tracking.
     room_m: float = 30.0  # farther from the tracking-space origin
     max_device_speed_m_s: float = 20.0  # faster than this from its last believed pose
@@ -104,6 +106,8 @@ class DaemonConfig:
             v = getattr(self, key)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"{w}{key}: must be a positive number, found {v!r}")
+        if not (isinstance(self.smoothing, (int, float)) and 0.0 <= self.smoothing < 1.0):
+            raise ConfigError(f"{w}smoothing: must be a number from 0 (off) to below 1, found {self.smoothing!r}")
         if self.resume_blend_frames < 0:
             raise ConfigError(f"{w}resume_blend_frames: must be >= 0, found {self.resume_blend_frames!r}")
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
@@ -134,6 +138,7 @@ _SCALARS: dict[str, tuple[tuple[type, ...], bool, bool]] = {
     "resume_blend_frames": ((int,), False, False),
     "lost_policy": ((str,), False, False),
     "reach": ((bool,), False, False),
+    "smoothing": ((int, float), False, False),
     "room_m": ((int, float), False, False),
     "max_device_speed_m_s": ((int, float), False, False),
     "body_reach_m": ((int, float), False, False),

@@ -55,6 +55,9 @@ def add_session_arguments(p: argparse.ArgumentParser, demo: bool = False) -> Non
     p.add_argument("--reach", choices=("on", "off"), default=None,
                    help="put hands, feet and head exactly on their devices after the network (default on; "
                         "off: the paper's learned IK alone)")
+    p.add_argument("--smoothing", type=float, metavar="S",
+                   help="steady the network's body before the reach: 0 (off) to below 1 (default 0.5; "
+                        "models exported with it, engines/smoothing.py)")
     p.add_argument("--quiet", action="store_true", default=None,
                    help="no live status line (the final statistics are still printed)")
     p.add_argument("--stats-json", metavar="FILE", help="write the final statistics as JSON")
@@ -77,7 +80,7 @@ def config_from_args(args: argparse.Namespace, **forced: Any) -> DaemonConfig:
     cfg = load_config(getattr(args, "config", None))
     ov: dict[str, Any] = {}
     for k in ("engine", "model", "threads", "rate_hz", "hold_s", "lost_policy", "quiet", "stats_json",
-              "duration_s", "calibration", "bvh_out", "realtime", "loop", "avatar", "view", "view_port"):
+              "duration_s", "calibration", "bvh_out", "realtime", "loop", "avatar", "view", "view_port", "smoothing"):
         v = getattr(args, k, None)
         if v is not None:
             ov[k] = v

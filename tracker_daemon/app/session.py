@@ -30,6 +30,7 @@ from tracker_daemon.daemon import Daemon, TickResult
 from tracker_daemon.engines.base import PoseEngine
 from tracker_daemon.engines.ik_engine import IKPoseEngine
 from tracker_daemon.engines.onnx_engine import EngineError, OnnxPoseEngine
+from tracker_daemon.engines.smoothing import DEFAULT_SMOOTHING
 from tracker_daemon.files.destination_lock import claim_destinations
 from tracker_daemon.kinematics.skeleton import SPARSE_JOINTS
 from tracker_daemon.outputs import Output, make_output
@@ -64,7 +65,8 @@ def replay_log(path: str | None) -> Path:
     return Path(path) if path else example_log()
 
 
-def make_engine(kind: str, model: str | Path | None = None, threads: int = 1) -> PoseEngine:
+def make_engine(kind: str, model: str | Path | None = None, threads: int = 1,
+                smoothing: float = DEFAULT_SMOOTHING) -> PoseEngine:
     """The pose engine: ``onnx`` (SparsePoser through onnxruntime) or ``ik`` (analytic IK baseline)."""
     if kind == "ik":
         return IKPoseEngine()
@@ -80,7 +82,7 @@ def make_engine(kind: str, model: str | Path | None = None, threads: int = 1) ->
         raise UserError(f"no ONNX model at {path}: pass --model PATH (a folder from sparseposer-export), "
                         f"or use --engine ik for the analytic IK baseline")
     try:
-        return OnnxPoseEngine(path, threads=threads)
+        return OnnxPoseEngine(path, threads=threads, smoothing=smoothing)
     except ImportError as e:
         raise UserError(f"onnxruntime is not installed ({e}); pip install onnxruntime, or use --engine ik") from None
     except EngineError as e:  # one line naming the file (MetadataError is a ValueError: one line too)
@@ -163,7 +165,7 @@ def build_daemon(cfg: DaemonConfig, calibration: Calibration, backend: DeviceBac
                  engine: PoseEngine | None = None) -> tuple[Daemon, BVHRecorder | None]:
     """The daemon ``cfg`` describes, with its BVH recorder when ``cfg.bvh_out`` asks for one."""
     backend = backend if backend is not None else backend_for(cfg)
-    engine = engine if engine is not None else make_engine(cfg.engine, cfg.model, cfg.threads)
+    engine = engine if engine is not None else make_engine(cfg.engine, cfg.model, cfg.threads, cfg.smoothing)
     check_rate_matches_model(engine, cfg.rate_hz, cfg.source)
     outputs = make_outputs(cfg, calibration)
     view = None

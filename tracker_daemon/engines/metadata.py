@@ -23,6 +23,11 @@ Three graphs make one model (see ``benchmarks/inference.md``):
   ``reach_weight`` (6,) float64, the per-sensor easing weights (0: the network's pose), and one
   more output, ``network_local_rotations`` (J, 4), the rotations before the reach;
   ``local_rotations`` is then the reached pose.
+  With the pose smoothing in the graph too (metadata ``smoothing``: ``{"open_chord": c}``,
+  ``tracker_daemon/engines/smoothing.py``; only beside the reach), two more inputs:
+  ``smooth_prev`` (J, 4) float32, the filter's last output (its ``network_local_rotations``), and
+  ``smooth_alpha_min`` (1,) float32 (1: off, the network's pose as it is); the network's rotations
+  are filtered before the reach, and ``network_local_rotations`` is the filtered pose.
   ``phases`` K is the shift ensemble (tracker_daemon/engines/shift_ensemble.py): K
   phase windows, their estimates blended in the graph; K = 1 is the paper's plain
   inference.
@@ -33,7 +38,7 @@ Three graphs make one model (see ``benchmarks/inference.md``):
   groups of K windows of one moment, element k of a group giving its frame W-1-k.
 
 Format version 2 is the one with the tick graph, 3 the one whose tick graph may carry the reach
-step (both read); version-1 files (the network as the real-time graph) are refused: re-export the
+step, 4 the one whose tick graph may also carry the pose smoothing (all three read); version-1 files (the network as the real-time graph) are refused: re-export the
 checkpoint with ``sparseposer-export``.
 """
 from __future__ import annotations
@@ -52,10 +57,12 @@ from tracker_daemon.kinematics.skeleton import (
 )
 
 FORMAT = "sparseposer-onnx"
-# 3: the tick graph may carry the reach step (input reach_weight, metadata field reach); 2: without it
-# (still read: the daemon runs the reach in numpy after it); 1: the network as the real-time graph (refused)
-FORMAT_VERSION = 3
-SUPPORTED_FORMAT_VERSIONS = (2, 3)
+# 4: the tick graph may carry the pose smoothing (inputs smooth_prev, smooth_alpha_min, metadata field
+# smoothing); 3: the reach step (input reach_weight, metadata field reach), no smoothing (still read: the
+# pose goes unsmoothed); 2: neither (still read: the daemon runs the reach in numpy after it);
+# 1: the network as the real-time graph (refused)
+FORMAT_VERSION = 4
+SUPPORTED_FORMAT_VERSIONS = (2, 3, 4)
 
 GRAPH_REALTIME = "realtime"
 GRAPH_STATIC = "static_encoder"
@@ -82,6 +89,10 @@ IN_REACH_WEIGHT = "reach_weight"
 OUT_NETWORK_LOCAL = "network_local_rotations"
 REACH_TICK_OUTPUTS = TICK_OUTPUTS + (OUT_NETWORK_LOCAL,)
 REACH_SETTINGS = ("legs", "head_passes", "twist_share")  # the keys of metadata ``reach``
+# with the pose smoothing in the tick graph (metadata ``smoothing``)
+IN_SMOOTH_PREV = "smooth_prev"
+IN_SMOOTH_ALPHA = "smooth_alpha_min"
+SMOOTHING_SETTINGS = ("open_chord",)  # the keys of metadata ``smoothing``
 # the network graph (offline, dynamic batch): outputs OUT_DQ and OUT_GENERATOR_DQ
 IN_Q_SPARSE = "q_sparse"
 IN_DISPLACEMENT = "displacement"
@@ -114,6 +125,7 @@ class ModelMetadata:
     producer: str = ""
     phases: int = 1  # shift-ensemble phases (realtime graphs)
     reach: dict[str, Any] = field(default_factory=dict)  # realtime: the reach step's settings in the graph ({}: none)
+    smoothing: dict[str, Any] = field(default_factory=dict)  # realtime: the pose smoothing's settings ({}: none)
     config: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, str] = field(default_factory=dict)  # any other metadata_props, as found
 
@@ -141,6 +153,7 @@ class ModelMetadata:
             "producer": self.producer,
             "phases": str(int(self.phases)),
             "reach": json.dumps(self.reach, sort_keys=True),
+            "smoothing": json.dumps(self.smoothing, sort_keys=True),
             "config": json.dumps(self.config, sort_keys=True),
         }
         props.update({k: v for k, v in self.extra.items() if k not in props})
@@ -162,7 +175,7 @@ class ModelMetadata:
         known = {"format", "format_version", "graph", "batch", "joint_names", "parents", "reference_offsets",
                  "sparse_joints", "sparse_joint_names", "window", "fps", "future_frames", "model_version",
                  "training_split_hash", "static_graph", "static_outputs", "opset", "producer", "config", "phases",
-                 "reach"}
+                 "reach", "smoothing"}
         return cls(
             graph=_parse(props, "graph", str, source),
             joint_names=_parse(props, "joint_names", _json_list(str), source),
@@ -182,6 +195,7 @@ class ModelMetadata:
             producer=props.get("producer", ""),
             phases=_parse(props, "phases", int, source) if "phases" in props else 1,
             reach=_parse(props, "reach", _json_dict, source) if props.get("reach") else {},  # absent: none
+            smoothing=_parse(props, "smoothing", _json_dict, source) if props.get("smoothing") else {},
             config=json.loads(props["config"]) if props.get("config") else {},
             extra={k: v for k, v in props.items() if k not in known},
         )
@@ -246,6 +260,17 @@ class ModelMetadata:
             missing = [k for k in REACH_SETTINGS if k not in self.reach]
             if missing:
                 raise bad("reach", f"the settings {', '.join(REACH_SETTINGS)}", f"{self.reach} (no {missing[0]})")
+        if self.smoothing:
+            if not self.reach:
+                raise bad("smoothing", "{} (the pose smoothing comes only with the reach step in the graph)",
+                          self.smoothing)
+            missing = [k for k in SMOOTHING_SETTINGS if k not in self.smoothing]
+            if missing:
+                raise bad("smoothing", f"the settings {', '.join(SMOOTHING_SETTINGS)}",
+                          f"{self.smoothing} (no {missing[0]})")
+            chord = self.smoothing["open_chord"]
+            if not isinstance(chord, (int, float)) or not 0.0 < float(chord) <= 2.0:
+                raise bad("smoothing", "open_chord in (0, 2]", repr(chord))
 
 
 def _parse(props: Mapping[str, str], name: str, kind, source: str):

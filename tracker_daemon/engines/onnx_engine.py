@@ -21,7 +21,12 @@
   ``reach_settings`` (None otherwise), and ``infer_reach(sparse_pos, sparse_rot, weight)``
   is then the same one ``session.run`` giving both the network's rotations and the reached
   ones (``engines/reach.py``, with the daemon's per-sensor easing weights); ``infer`` gives
-  the network's alone.
+  the network's alone;
+* a file whose tick graph also carries the pose smoothing (metadata ``smoothing``,
+  ``engines/smoothing.py``) filters the network's rotations from one tick to the next before the
+  reach: the engine keeps the filter's last output and feeds it back (``smoothing``, the
+  constructor's knob: 0 off, 0.5 the default; ``set_skeleton`` starts it afresh). ``outputs``,
+  ``infer_dq`` and ``network_input`` run unfiltered and leave the filter as it was.
 
 onnxruntime runs single-threaded by default (``threads=1``) so that the engine
 coexists with SteamVR and a game; ``threads`` raises the intra-op thread count.
@@ -40,6 +45,8 @@ from tracker_daemon.engines.metadata import (
     GRAPH_STATIC,
     IN_OFFSETS,
     IN_REACH_WEIGHT,
+    IN_SMOOTH_ALPHA,
+    IN_SMOOTH_PREV,
     IN_WINDOW_POS,
     IN_WINDOW_ROT,
     OUT_DISPLACEMENT,
@@ -54,6 +61,7 @@ from tracker_daemon.engines.metadata import (
     MetadataError,
     ModelMetadata,
 )
+from tracker_daemon.engines.smoothing import DEFAULT_SMOOTHING, min_alpha
 from tracker_daemon.kinematics.skeleton import JOINT_NAMES, PARENTS, SPARSE_JOINTS
 from tracker_daemon.paths import DEFAULT_MODEL_DIR
 
@@ -131,7 +139,10 @@ class OnnxPoseEngine:
     name = "onnx"
 
     def __init__(self, model: str | Path = DEFAULT_MODEL, *, threads: int = 1, window: int = WINDOW,
-                 offsets: np.ndarray | None = None, static_model: str | Path | None = None) -> None:
+                 offsets: np.ndarray | None = None, static_model: str | Path | None = None,
+                 smoothing: float = DEFAULT_SMOOTHING) -> None:
+        self.smoothing = float(smoothing)
+        self._alpha_on = np.full(1, min_alpha(smoothing), dtype=np.float32)
         try:
             self._load(model, threads, window, static_model)
         except MetadataError as e:
@@ -176,10 +187,15 @@ class OnnxPoseEngine:
         if self.reach_settings is not None:
             _check_io(self._rt, path, IN_REACH_WEIGHT, (S,), dtype="double")
             _check_io(self._rt, path, OUT_NETWORK_LOCAL, (J, 4), "output")
+        # the pose smoothing in the graph (beside the reach only: the metadata's validate says so)
+        self.smoothing_settings: dict | None = dict(meta.smoothing) if meta.smoothing else None
+        if self.smoothing_settings is not None:
+            _check_io(self._rt, path, IN_SMOOTH_PREV, (J, 4))
+            _check_io(self._rt, path, IN_SMOOTH_ALPHA, (1,))
         self._static_names = [o.name for o in self._st.get_outputs()]
         rt_inputs = {i.name for i in self._rt.get_inputs()}
         missing = [n for n in self._static_names if n not in rt_inputs]
-        n_own = 3 + (self.reach_settings is not None)
+        n_own = 3 + (self.reach_settings is not None) + 2 * (self.smoothing_settings is not None)
         if missing or len(rt_inputs) != n_own + len(self._static_names):
             raise MetadataError(f"{path.name}: graph inputs {sorted(rt_inputs)} do not match the static encoder's "
                                 f"outputs {self._static_names} and metadata 'reach' {meta.reach} "
@@ -190,6 +206,10 @@ class OnnxPoseEngine:
         self._both = [OUT_NETWORK_LOCAL, OUT_LOCAL]
         self._outputs = list(TICK_OUTPUTS if self.reach_settings is None else REACH_TICK_OUTPUTS)
         self._no_reach = np.zeros(N_SPARSE)
+        self._alpha_off = np.ones(1, dtype=np.float32)
+        self._identity = np.zeros((J, 4), dtype=np.float32)
+        self._identity[:, 0] = 1.0
+        self._smoothed: np.ndarray | None = None  # the filter's last output (float32), None: start afresh
         self._feed: dict[str, np.ndarray] | None = None
         self._prev: np.ndarray | None = None
         self._prev_reached: np.ndarray | None = None
@@ -213,6 +233,10 @@ class OnnxPoseEngine:
                                          for n, f in zip(self._static_names, feats)}}
         if self.reach_settings is not None:
             self._feed[IN_REACH_WEIGHT] = self._no_reach  # 0: the network's pose (infer, outputs)
+        if self.smoothing_settings is not None:  # off: the calls that do not filter
+            self._feed[IN_SMOOTH_PREV] = self._identity
+            self._feed[IN_SMOOTH_ALPHA] = self._alpha_off
+        self._smoothed = None
         self._prev = None
         self._prev_reached = None
 
@@ -263,8 +287,13 @@ class OnnxPoseEngine:
 
     def infer(self, sparse_pos: np.ndarray, sparse_rot: np.ndarray) -> np.ndarray:
         """Local rotations (J, 4) of the current (last) frame, the network's: one session.run."""
-        local = self._run(self._local_only, self._window(sparse_pos, sparse_rot))[0].astype(np.float64)
-        self._prev = local = _aligned(local, self._prev)
+        feed = self._window(sparse_pos, sparse_rot)
+        if self.smoothing_settings is None:
+            local = self._run(self._local_only, feed)[0]
+        else:
+            local = self._run_smoothed(self._local_only, feed)[0]
+            self._smoothed = local
+        self._prev = local = _aligned(local.astype(np.float64), self._prev)
         return local
 
     def infer_reach(self, sparse_pos: np.ndarray, sparse_rot: np.ndarray,
@@ -277,12 +306,27 @@ class OnnxPoseEngine:
         feed = self._window(sparse_pos, sparse_rot)
         feed[IN_REACH_WEIGHT] = self._weights(reach_weight)
         try:
-            net, reached = self._run(self._both, feed)
+            if self.smoothing_settings is None:
+                net, reached = self._run(self._both, feed)
+            else:
+                net, reached = self._run_smoothed(self._both, feed)
+                self._smoothed = net
         finally:
             feed[IN_REACH_WEIGHT] = self._no_reach  # the feed's default for the other calls
         self._prev = net = _aligned(net.astype(np.float64), self._prev)
         self._prev_reached = reached = _aligned(reached.astype(np.float64), self._prev_reached)
         return net, reached
+
+    def _run_smoothed(self, names: list[str], feed: dict[str, np.ndarray]) -> list[np.ndarray]:
+        """One run with the filter on, from its last output (none yet: passed through, and it starts)."""
+        if self._smoothed is not None:
+            feed[IN_SMOOTH_PREV] = self._smoothed
+            feed[IN_SMOOTH_ALPHA] = self._alpha_on
+        try:
+            return self._run(names, feed)
+        finally:
+            feed[IN_SMOOTH_PREV] = self._identity
+            feed[IN_SMOOTH_ALPHA] = self._alpha_off
 
     @staticmethod
     def _weights(w: np.ndarray) -> np.ndarray:
@@ -296,6 +340,7 @@ class OnnxPoseEngine:
         return (f"SparsePoser ONNX {self.path.name} ({m.model_version}, window {m.window}, "
                 f"{self.phases} phase{'s' if self.phases != 1 else ''}, "
                 f"{'the reach step in the graph, ' if self.reach_settings else ''}"
+                f"{f'smoothing {self.smoothing:g}, ' if self.smoothing_settings else ''}"
                 f"{self.threads} thread{'s' if self.threads != 1 else ''})")
 
 

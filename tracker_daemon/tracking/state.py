@@ -6,7 +6,8 @@ lost device does is decided here:
 0. **Gate**: a measured pose is believed only if it passes :mod:`tracker_daemon.tracking.gate` (finite, a rotation,
    in the room, on the body, humanly fast), kept on the hemisphere of the sensor's previous one.
 1. **Hold** (lost for less than ``hold_s``, default 0.5 s): the last motion carried on for ``predict_s``,
-   then (policy ``follow``) riding with its anchor as below, else frozen in the world.
+   then (policy ``follow``) riding with its anchor as below, else frozen in the world; a lost pelvis rides
+   with the headset at once (``hips_follow_head``: carried on, it runs past a user who stops).
 2. **Lost** (``age >= hold_s``): said ONCE (a logging warning per loss episode; repeats
    of a flapping device within ``warn_interval_s`` are counted, not logged), and the
    avatar is kept stable. Policy ``follow`` (default): from that moment the joint rides
@@ -39,6 +40,7 @@ import numpy as np
 from tracker_daemon.kinematics import quat
 from tracker_daemon.kinematics.skeleton import JOINT_INDEX, LIMB_CHAINS
 from tracker_daemon.tracking.gate import GateLimits, PlausibilityGate
+from tracker_daemon.tracking.predict import carried_on
 from tracker_daemon.tracking.sensors import (
     ANCHOR_INDEX,
     HEAD,
@@ -94,6 +96,7 @@ class TrackingState:
     snap_m: float = 0.03  # a return this close to what was fed is taken at once; farther ones fade
     snap_deg: float = 5.0
     max_predict_turn_deg: float = 45.0
+    hips_follow_head: bool = True  # policy follow: a lost pelvis rides with the headset at once, not predicted
     flicker_window_s: float = 10.0  # this many dropouts of one sensor within the window: reported once
     flicker_count: int = 10
     gate_limits: GateLimits | None = None
@@ -111,6 +114,8 @@ class TrackingState:
         if self.hold_s < 0:
             raise ValueError(f"hold time must be >= 0, got {self.hold_s}")
         self.blend_frames = max(int(self.blend_frames), 0)
+        # how long a held sensor's last motion is carried on before it rides with its anchor (policy follow)
+        self._follow_after = [0.0 if self.hips_follow_head and s.role == Role.HIPS else self.predict_s for s in SENSORS]
         self._out_pos = np.zeros((6, 3))
         self._out_rot = np.zeros((6, 4))
         self._out_rot[:, 0] = 1.0
@@ -270,23 +275,10 @@ class TrackingState:
 
     # -- prediction over short gaps
     def _predicted(self, k: int, age: float) -> tuple[np.ndarray, np.ndarray]:
-        """The sensor's pose ``age`` s after its last believed one: its last motion carried on
-        for up to ``predict_s`` (bounded), then frozen in the world, as the model was trained."""
-        p, q = self._good_pos[k], self._good_rot[k]
-        dt = self._good_t[k] - self._prev_t[k]
-        if not (self.predict_s > 0 and np.isfinite(dt) and 0 < dt <= 2 * self.predict_s):
-            return p, q
-        s = min(age, self.predict_s) / dt
-        v = (p - self._prev_pos[k]) / dt
-        speed = float(np.linalg.norm(v))
-        if speed > self.max_predict_speed_m_s:
-            v *= self.max_predict_speed_m_s / speed
-        rel = quat.mul(q, quat.conj(self._prev_rot[k]))
-        rel = rel if rel[0] >= 0 else -rel
-        turn = min(s * float(quat.angle(rel)), np.radians(self.max_predict_turn_deg))
-        ang = float(quat.angle(rel))
-        step = quat.slerp(np.array([1.0, 0.0, 0.0, 0.0]), rel, turn / ang) if ang > 1e-9 else rel
-        return p + v * min(age, self.predict_s), quat.normalize(quat.mul(step, q))
+        """The sensor's pose ``age`` s after its last believed one (:func:`carried_on`)."""
+        return carried_on(self._good_pos[k], self._good_rot[k], self._prev_pos[k], self._prev_rot[k],
+                          self._good_t[k] - self._prev_t[k], age, self.predict_s, self.max_predict_speed_m_s,
+                          self.max_predict_turn_deg)
 
     def _good_rel_of(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Sensor k relative to its anchor at the last frame both were believed."""
@@ -398,6 +390,8 @@ class TrackingState:
                         close = (float(np.linalg.norm(pp - pos[k])) <= self.snap_m
                                  and float(np.degrees(quat.angle_between(pq, rot[k]))) <= self.snap_deg)
                         fed_p, fed_q = self._offset(k, pp, pq)  # what would be fed now, had it stayed away
+                    elif self._anchored[k] and ok[a]:  # where the ride has it now (the last fed pose is a frame old)
+                        fed_p, fed_q = self._offset(k, *self._abs(k, pos[a], rot[a]))
                     else:
                         fed_p, fed_q = out_p[k].copy(), out_q[k].copy()
                     if not close:
@@ -452,13 +446,15 @@ class TrackingState:
                     self._anchored[k] = False
                     self._blend_left[k] = 0
                     continue
-                if (self.follow_in_hold and self.policy == LossPolicy.FOLLOW and float(age[k]) > self.predict_s
+                if (self.follow_in_hold and self.policy == LossPolicy.FOLLOW and float(age[k]) > self._follow_after[k]
                         and ok[a] and self._good_rel[k]):
                     if not self._anchored[k]:
                         self._rel_pos[k], self._rel_rot[k] = self._good_rel_of(k)
                         self._anchored[k] = True
                         tp, tq = self._abs(k, pos[a], rot[a])
-                        self._start_fade(k, out_p[k].copy(), out_q[k].copy(), tp, tq)
+                        if self._follow_after[k] > 0:  # from the carried-on motion to the ride: faded
+                            self._start_fade(k, out_p[k].copy(), out_q[k].copy(), tp, tq)
+                        # (riding from the first lost frame continues the last believed pose: no fade)
                     tp, tq = self._abs(k, pos[a], rot[a])
                     out_p[k], out_q[k], _ = self._faded(k, tp, tq)
                     continue

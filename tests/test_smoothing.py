@@ -1,0 +1,159 @@
+"""The pose smoothing (issue 13: a learned body that jitters no more than IK): the numpy filter
+(tracker_daemon/engines/smoothing.py) does what it says; the tick graph's twin (export/tick_graph.py,
+``SmoothGraph``) equals it through a real onnxruntime session; the engine feeds the filter its
+last output, starts afresh with a new skeleton, and with smoothing 0 gives the network's pose."""
+from __future__ import annotations
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from export.onnx_export import DEFAULT_OPSET, _to_onnx
+from export.tick_graph import SmoothGraph
+from tracker_daemon.app.config import ConfigError, DaemonConfig
+from tracker_daemon.engines import metadata as mm
+from tracker_daemon.engines.onnx_engine import OnnxPoseEngine, session_options
+from tracker_daemon.engines.smoothing import OPEN_CHORD, min_alpha, smooth
+from tracker_daemon.kinematics import quat
+from tracker_daemon.kinematics.skeleton import N_JOINTS, SPARSE_JOINTS
+from tracker_daemon.motion.resample import resample
+from tracker_daemon.motion.retarget import load_canonical
+
+
+def _near(q: np.ndarray, deg: float, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    turn = quat.from_rotvec(rng.normal(0.0, np.radians(deg), (len(q), 3)))
+    return quat.normalize(quat.mul(turn, q))
+
+
+def _poses(seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return quat.normalize(rng.normal(size=(N_JOINTS, 4)))
+
+
+def test_a_still_joint_moves_min_alpha_of_the_way_and_a_fast_one_is_not_filtered():
+    prev = _poses(0)
+    slow = _near(prev, 0.2, 1)  # chords ~0.003: alpha ~ 0.53
+    out = smooth(prev, slow, 0.5)
+    frac = np.linalg.norm(out - prev, axis=1) / np.linalg.norm(slow - prev, axis=1)
+    assert np.all((frac > 0.49) & (frac < 0.6))
+    fast = _near(prev, 30.0, 2)  # chords far above OPEN_CHORD: the network's own rotation
+    got = smooth(prev, fast, 0.5)
+    np.testing.assert_allclose(np.abs(np.sum(got * fast, axis=1)), 1.0, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(out, axis=1), 1.0, atol=1e-12)
+
+
+def test_the_other_hemisphere_is_the_same_rotation():
+    prev = _poses(3)
+    q = _near(prev, 0.5, 4)
+    np.testing.assert_allclose(smooth(prev, -q, 0.5), smooth(prev, q, 0.5), atol=1e-12)
+
+
+def test_off_and_the_first_frame_pass_the_pose_through():
+    q = _poses(5)
+    np.testing.assert_array_equal(smooth(None, q, 0.5), q)
+    np.testing.assert_array_equal(smooth(_poses(6), q, 1.0), q)
+    assert min_alpha(0.0) == 1.0 and min_alpha(0.5) == 0.5
+    for bad in (-0.1, 1.0, 2.0):
+        with pytest.raises(ValueError, match="smoothing must be in"):
+            min_alpha(bad)
+
+
+@pytest.fixture(scope="module")
+def smooth_session(tmp_path_factory):
+    import onnxruntime as ort
+
+    args = (torch.as_tensor(_poses(7), dtype=torch.float32), torch.as_tensor(_poses(8), dtype=torch.float32),
+            torch.full((1,), 0.5))
+    path = tmp_path_factory.mktemp("smooth") / "smooth.onnx"
+    onnx.save(_to_onnx(SmoothGraph(OPEN_CHORD).eval(), args, ["local", "prev", "alpha"], ["out"], DEFAULT_OPSET),
+              str(path))
+    s = ort.InferenceSession(str(path), session_options(1), providers=["CPUExecutionProvider"])
+    return lambda local, prev, a: s.run(None, {"local": local.astype(np.float32), "prev": prev.astype(np.float32),
+                                               "alpha": np.full(1, a, np.float32)})[0]
+
+
+@pytest.mark.parametrize("deg", [0.1, 1.0, 3.0, 40.0])
+def test_the_graphs_filter_is_the_numpy_one(smooth_session, deg):
+    for seed in range(5):
+        prev = _poses(seed).astype(np.float32)
+        q = _near(prev.astype(float), deg, seed + 10).astype(np.float32)
+        q[::3] *= -1.0  # some on the other hemisphere
+        want = smooth(prev.astype(float), q.astype(float), 0.5)
+        np.testing.assert_allclose(smooth_session(q, prev, 0.5), want, atol=2e-6)
+        np.testing.assert_array_equal(smooth_session(q, prev, 1.0), q)  # off: bit for bit
+
+
+def _walk_windows(walk_file, every: int = 7, n: int = 12):
+    m = resample(load_canonical(walk_file), 60.0)
+    pos, rot = m.world()
+    sp, sr = pos[:, SPARSE_JOINTS], rot[:, SPARSE_JOINTS]
+    return m.offsets, [(sp[s : s + 64], sr[s : s + 64]) for s in range(200, 200 + every * n, every)]
+
+
+def test_the_engine_filters_from_its_last_output_and_starts_afresh(onnx_model, walk_file):
+    eng, raw = OnnxPoseEngine(onnx_model["dir"]), OnnxPoseEngine(onnx_model["dir"], smoothing=0.0)
+    assert eng.smoothing_settings == {"open_chord": OPEN_CHORD} and "smoothing 0.5" in eng.describe()
+    offsets, windows = _walk_windows(walk_file, every=1)  # consecutive ticks
+    eng.set_skeleton(offsets)
+    raw.set_skeleton(offsets)
+    prev = None
+    moved = 0.0
+    for k, (wp, wq) in enumerate(windows):
+        net_raw = raw.infer(wp, wq)
+        net, reached = eng.infer_reach(wp, wq, np.ones(6)) if k % 2 else (eng.infer(wp, wq), None)
+        want = smooth(prev, net_raw, 0.5)
+        np.testing.assert_allclose(np.abs(np.sum(net * want, axis=1)), 1.0, atol=1e-6)
+        moved = max(moved, float(np.degrees(quat.angle_between(net, net_raw)).max()))
+        prev = net
+    assert moved > 0.01  # it did filter something on a walk
+    # a new skeleton: the filter starts afresh (the first tick is the network's own pose)
+    eng.set_skeleton(offsets)
+    wp, wq = windows[0]
+    np.testing.assert_allclose(eng.infer(wp, wq), OnnxPoseEngine(onnx_model["dir"], offsets=offsets, smoothing=0.0)
+                               .infer(wp, wq), atol=0)
+
+
+def test_outputs_and_infer_dq_run_unfiltered_and_leave_the_filter_alone(onnx_model, walk_file):
+    eng = OnnxPoseEngine(onnx_model["dir"])
+    assert eng.smoothing_settings is not None  # the shipped model carries it
+    raw = OnnxPoseEngine(onnx_model["dir"], smoothing=0.0)
+    offsets, windows = _walk_windows(walk_file, every=1, n=3)
+    eng.set_skeleton(offsets)
+    raw.set_skeleton(offsets)
+    eng.infer(*windows[0])
+    before = eng._smoothed.copy()
+    outs = eng.outputs(*windows[1])
+    np.testing.assert_array_equal(outs[mm.OUT_NETWORK_LOCAL], outs[mm.OUT_LOCAL])  # weights 0, unfiltered
+    np.testing.assert_array_equal(eng.infer_dq(*windows[1]), raw.infer_dq(*windows[1]))
+    np.testing.assert_array_equal(eng._smoothed, before)
+
+
+def test_the_config_checks_smoothing():
+    assert DaemonConfig().smoothing == 0.5
+    for bad in (-0.2, 1.0, "lots"):
+        with pytest.raises(ConfigError, match="smoothing: must be a number from 0"):
+            DaemonConfig(smoothing=bad).validate()
+
+
+def test_the_evaluations_reach_method_smooths_as_the_daemon_does(walk_file):
+    from model.evaluate import reach_method, sparse_input
+    from tracker_daemon.engines import analytic_ik
+    from tracker_daemon.engines.reach import ReachStep
+
+    m = resample(load_canonical(walk_file), 60.0)
+    m.rotations, m.root_positions = m.rotations[:90], m.root_positions[:90]
+    base = analytic_ik.ik_method()
+    local, _ = base(m)
+    sp, sr = sparse_input(m)
+    step = ReachStep(np.asarray(m.offsets, dtype=float))
+    runs = {}
+    for s in (0.0, 0.5):
+        runs[s] = got = reach_method(base, smoothing=s)(m)[0]
+        prev, want = None, []
+        for t in range(len(local)):
+            prev = smooth(prev, local[t], min_alpha(s))
+            want.append(step.solve(prev, sp[t, 0], sp[t], sr[t], np.ones(6)))
+        np.testing.assert_allclose(np.abs(np.sum(got * np.array(want), axis=-1)), 1.0, atol=1e-9)
+    assert np.degrees(quat.angle_between(runs[0.0], runs[0.5])).max() > 0.01  # it smooths
