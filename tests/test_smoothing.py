@@ -157,3 +157,13 @@ def test_the_evaluations_reach_method_smooths_as_the_daemon_does(walk_file):
             want.append(step.solve(prev, sp[t, 0], sp[t], sr[t], np.ones(6)))
         np.testing.assert_allclose(np.abs(np.sum(got * np.array(want), axis=-1)), 1.0, atol=1e-9)
     assert np.degrees(quat.angle_between(runs[0.0], runs[0.5])).max() > 0.01  # it smooths
+
+
+def test_a_pose_that_is_not_finite_does_not_stay_in_the_filter(onnx_model, walk_file):
+    eng = OnnxPoseEngine(onnx_model["dir"])
+    offsets, windows = _walk_windows(walk_file, every=1, n=2)
+    eng.set_skeleton(offsets)
+    eng.infer(*windows[0])
+    eng._keep_smoothed(np.full((N_JOINTS, 4), np.nan, dtype=np.float32))  # as if the graph had answered NaN
+    assert eng._smoothed is None
+    assert np.isfinite(eng.infer(*windows[1])).all()  # started afresh, not NaN for ever

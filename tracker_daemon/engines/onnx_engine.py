@@ -292,7 +292,7 @@ class OnnxPoseEngine:
             local = self._run(self._local_only, feed)[0]
         else:
             local = self._run_smoothed(self._local_only, feed)[0]
-            self._smoothed = local
+            self._keep_smoothed(local)
         self._prev = local = _aligned(local.astype(np.float64), self._prev)
         return local
 
@@ -310,7 +310,7 @@ class OnnxPoseEngine:
                 net, reached = self._run(self._both, feed)
             else:
                 net, reached = self._run_smoothed(self._both, feed)
-                self._smoothed = net
+                self._keep_smoothed(net)
         finally:
             feed[IN_REACH_WEIGHT] = self._no_reach  # the feed's default for the other calls
         self._prev = net = _aligned(net.astype(np.float64), self._prev)
@@ -327,6 +327,10 @@ class OnnxPoseEngine:
         finally:
             feed[IN_SMOOTH_PREV] = self._identity
             feed[IN_SMOOTH_ALPHA] = self._alpha_off
+
+    def _keep_smoothed(self, local: np.ndarray) -> None:
+        # a pose that is not finite must not become the filter's past for good: it starts afresh instead
+        self._smoothed = local if np.isfinite(local).all() else None
 
     @staticmethod
     def _weights(w: np.ndarray) -> np.ndarray:
