@@ -42,7 +42,8 @@ resume_blend_frames: 10
 reach: true
 
 # Before the reach, the network's body is steadied from frame to frame (an adaptive low-pass that opens
-# with speed, so fast motion keeps no lag): 0 is off, up to below 1; models exported with it only.
+# with speed, so fast motion keeps no lag): 0 is off, up to below 1; models exported with it only; off with
+# reach: false (the paper's chain).
 smoothing: 0.5
 
 # The plausibility gate: a device pose is believed only if its rotation is a rotation and it is

@@ -124,14 +124,17 @@ def test_outputs_and_infer_dq_run_unfiltered_and_leave_the_filter_alone(onnx_mod
     raw.set_skeleton(offsets)
     eng.infer(*windows[0])
     before = eng._smoothed.copy()
-    outs = eng.outputs(*windows[1])
-    np.testing.assert_array_equal(outs[mm.OUT_NETWORK_LOCAL], outs[mm.OUT_LOCAL])  # weights 0, unfiltered
+    outs = eng.outputs(*windows[1])  # eng has a filter state now; raw never filters
+    np.testing.assert_array_equal(outs[mm.OUT_NETWORK_LOCAL], raw.outputs(*windows[1])[mm.OUT_NETWORK_LOCAL])
     np.testing.assert_array_equal(eng.infer_dq(*windows[1]), raw.infer_dq(*windows[1]))
     np.testing.assert_array_equal(eng._smoothed, before)
+    filtered = eng.infer(*windows[1])  # while infer does filter from that state
+    assert np.degrees(quat.angle_between(filtered, raw.infer(*windows[1]))).max() > 1e-3
 
 
 def test_the_config_checks_smoothing():
-    assert DaemonConfig().smoothing == 0.5
+    assert DaemonConfig().smoothing == 0.5 and DaemonConfig().engine_smoothing == 0.5
+    assert DaemonConfig(reach=False).engine_smoothing == 0.0  # --reach off: the paper's chain, unfiltered
     for bad in (-0.2, 1.0, "lots"):
         with pytest.raises(ConfigError, match="smoothing: must be a number from 0"):
             DaemonConfig(smoothing=bad).validate()

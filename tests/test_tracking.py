@@ -331,3 +331,27 @@ def test_a_returning_device_fades_from_where_its_ride_has_it_now():
     assert np.linalg.norm(at_return) < 0.021  # from the ride's pose now, a fade step (not a frame of walking behind)
     off = [np.linalg.norm(f - t) for f, t, _ in fed[30:]]
     assert all(b <= a + 1e-9 for a, b in zip(off, off[1:])) and off[-1] < 1e-6  # faded out, never back up
+
+
+@pytest.mark.parametrize("head_lost", [range(25, 30), range(22, 28)])
+def test_a_riding_pelvis_whose_headset_drops_out_is_faded_back_onto_it(head_lost):
+    # the pelvis is lost for frames 20-39 while the user walks at 2 m/s; the headset, its anchor, drops out
+    # for a few frames in between: when the headset is back, the pelvis rides with it again, faded in
+    ts = TrackingState()
+    pos, rot = _tpose_sparse()
+    dt = 1 / 60
+    fed = []
+    for i in range(60):
+        p = pos.copy()
+        p[:, 2] += 2.0 * dt * i
+        ok = np.ones(6, dtype=bool)
+        if 20 <= i < 40:
+            ok[0] = False
+            p[0] = np.nan
+        if i in head_lost:
+            ok[3] = False
+            p[3] = np.nan
+        fp, _ = ts.update(i * dt, p, rot, ok)
+        fed.append(fp[0].copy())
+    steps = np.linalg.norm(np.diff(np.array(fed), axis=0), axis=1)
+    assert steps.max() < 2.0 * dt + 0.021 + 1e-9  # the walk's own step plus at most a fade step: no jump

@@ -88,6 +88,11 @@ class DaemonConfig:
     view_port: int = 8080
     source: str = ""  # the file this came from ("" = defaults only)
 
+    @property
+    def engine_smoothing(self) -> float:
+        """The pose smoothing the engine runs with: none with ``reach: false`` (the paper's chain)."""
+        return float(self.smoothing) if self.reach else 0.0
+
     def validate(self, where: str = "") -> "DaemonConfig":
         w = f"{where}: " if where else ""
         if self.backend not in BACKENDS:

@@ -94,7 +94,7 @@ def run_demo(args: argparse.Namespace) -> int:
     bvh = None if str(args.bvh_out).lower() == "none" else args.bvh_out
     cfg = config_from_args(args, backend="replay", log=str(log_path), realtime=args.realtime, loop=False,
                            bvh_out=bvh)
-    engine = make_engine(cfg.engine, cfg.model, cfg.threads, cfg.smoothing)
+    engine = make_engine(cfg.engine, cfg.model, cfg.threads, cfg.engine_smoothing)
     backend.open()
     calibration, _ = calibrate_from_stream(backend)
     say(f"calibrated on the T-pose of {log_path.name} at the trigger press: "

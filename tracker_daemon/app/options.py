@@ -57,7 +57,7 @@ def add_session_arguments(p: argparse.ArgumentParser, demo: bool = False) -> Non
                         "off: the paper's learned IK alone)")
     p.add_argument("--smoothing", type=float, metavar="S",
                    help="steady the network's body before the reach: 0 (off) to below 1 (default 0.5; "
-                        "models exported with it, engines/smoothing.py)")
+                        "off with --reach off; models exported with it, engines/smoothing.py)")
     p.add_argument("--quiet", action="store_true", default=None,
                    help="no live status line (the final statistics are still printed)")
     p.add_argument("--stats-json", metavar="FILE", help="write the final statistics as JSON")

@@ -36,7 +36,7 @@ def add_run_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentP
 def run_run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     calibration = load_user_calibration(cfg.calibration)
-    engine = make_engine(cfg.engine, cfg.model, cfg.threads, cfg.smoothing)
+    engine = make_engine(cfg.engine, cfg.model, cfg.threads, cfg.engine_smoothing)
     backend = backend_for(cfg)
     open_backend(backend)
     status = StatusLine(quiet=cfg.quiet)

@@ -165,7 +165,7 @@ def build_daemon(cfg: DaemonConfig, calibration: Calibration, backend: DeviceBac
                  engine: PoseEngine | None = None) -> tuple[Daemon, BVHRecorder | None]:
     """The daemon ``cfg`` describes, with its BVH recorder when ``cfg.bvh_out`` asks for one."""
     backend = backend if backend is not None else backend_for(cfg)
-    engine = engine if engine is not None else make_engine(cfg.engine, cfg.model, cfg.threads, cfg.smoothing)
+    engine = engine if engine is not None else make_engine(cfg.engine, cfg.model, cfg.threads, cfg.engine_smoothing)
     check_rate_matches_model(engine, cfg.rate_hz, cfg.source)
     outputs = make_outputs(cfg, calibration)
     view = None

@@ -198,7 +198,7 @@ class OnnxPoseEngine:
         n_own = 3 + (self.reach_settings is not None) + 2 * (self.smoothing_settings is not None)
         if missing or len(rt_inputs) != n_own + len(self._static_names):
             raise MetadataError(f"{path.name}: graph inputs {sorted(rt_inputs)} do not match the static encoder's "
-                                f"outputs {self._static_names} and metadata 'reach' {meta.reach} "
+                                f"outputs {self._static_names} and metadata 'reach' {meta.reach}, 'smoothing' {meta.smoothing} "
                                 "(files from different exports?)")
         self._pos_shape, self._rot_shape = (W, S, 3), (W, S, 4)
         # preallocated: what a tick asks for (with the reach in the graph, the network's pose is its own output)

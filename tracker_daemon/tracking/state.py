@@ -452,13 +452,14 @@ class TrackingState:
                         self._rel_pos[k], self._rel_rot[k] = self._good_rel_of(k)
                         self._anchored[k] = True
                         tp, tq = self._abs(k, pos[a], rot[a])
-                        if self._follow_after[k] > 0:  # from the carried-on motion to the ride: faded
+                        # riding from the very first lost frame continues the last believed pose (an unfinished
+                        # fade decays on top); from a carried-on or frozen pose to the ride: faded
+                        if self._follow_after[k] > 0 or prev not in (OK, RESUMING):
                             self._start_fade(k, out_p[k].copy(), out_q[k].copy(), tp, tq)
-                        # (riding from the first lost frame continues the last believed pose: no fade)
                     tp, tq = self._abs(k, pos[a], rot[a])
                     out_p[k], out_q[k], _ = self._faded(k, tp, tq)
                     continue
-                if float(age[k]) > self.predict_s and self.follow_in_hold and self.policy == LossPolicy.FOLLOW \
+                if float(age[k]) > self._follow_after[k] and self.follow_in_hold and self.policy == LossPolicy.FOLLOW \
                         and not ok[a]:
                     continue  # (the anchor is lost too: the fed pose stays where it is)
                 bp, bq = self._predicted(k, float(age[k]))
