@@ -309,23 +309,32 @@ def test_a_lost_pelvis_rides_with_the_headset_from_its_first_lost_frame():
     assert np.linalg.norm(old - truth, axis=1)[30:38].max() > 0.15  # the prediction of before ran on (17 cm)
 
 
-def test_a_returning_device_fades_from_where_its_ride_has_it_now():
-    # the pelvis rides with the headset, which walks on; the pelvis tracker comes back 6 cm from the ride
-    ts = TrackingState()
+def _walk(ts: TrackingState, pelvis_lost: range, head_lost: range = range(0), back_offset: float = 0.0):
+    """The user walks +z at 2 m/s for 60 frames; the pelvis (and maybe the headset) drop out: per frame the
+    fed pelvis, the pelvis the tracker reports (``back_offset`` m off in x once it is back) and the headset."""
     pos, rot = _tpose_sparse()
     dt = 1 / 60
     fed = []
     for i in range(60):
         p = pos.copy()
-        p[:, 2] += 2.0 * dt * i  # 2 m/s
+        p[:, 2] += 2.0 * dt * i
         ok = np.ones(6, dtype=bool)
-        if 20 <= i < 30:
+        if i in pelvis_lost:
             ok[0] = False
             p[0] = np.nan
-        elif i >= 30:
-            p[0, 0] += 0.06  # where the tracker says the pelvis is, back
+        elif i > pelvis_lost.start:
+            p[0, 0] += back_offset
+        if i in head_lost:
+            ok[3] = False
+            p[3] = np.nan
         fp, _ = ts.update(i * dt, p, rot, ok)
         fed.append((fp[0].copy(), p[0].copy(), p[3].copy()))
+    return fed
+
+
+def test_a_returning_device_fades_from_where_its_ride_has_it_now():
+    # the pelvis rides with the headset, which walks on; the pelvis tracker comes back 6 cm from the ride
+    fed = _walk(TrackingState(), range(20, 30), back_offset=0.06)
     ride = fed[29][0] - fed[29][2]  # the pelvis relative to the headset while it rode
     at_return = fed[30][0] - (fed[30][2] + ride)
     assert np.linalg.norm(at_return) < 0.021  # from the ride's pose now, a fade step (not a frame of walking behind)
@@ -336,22 +345,7 @@ def test_a_returning_device_fades_from_where_its_ride_has_it_now():
 @pytest.mark.parametrize("head_lost", [range(25, 30), range(22, 28)])
 def test_a_riding_pelvis_whose_headset_drops_out_is_faded_back_onto_it(head_lost):
     # the pelvis is lost for frames 20-39 while the user walks at 2 m/s; the headset, its anchor, drops out
-    # for a few frames in between: when the headset is back, the pelvis rides with it again, faded in
-    ts = TrackingState()
-    pos, rot = _tpose_sparse()
-    dt = 1 / 60
-    fed = []
-    for i in range(60):
-        p = pos.copy()
-        p[:, 2] += 2.0 * dt * i
-        ok = np.ones(6, dtype=bool)
-        if 20 <= i < 40:
-            ok[0] = False
-            p[0] = np.nan
-        if i in head_lost:
-            ok[3] = False
-            p[3] = np.nan
-        fp, _ = ts.update(i * dt, p, rot, ok)
-        fed.append(fp[0].copy())
-    steps = np.linalg.norm(np.diff(np.array(fed), axis=0), axis=1)
-    assert steps.max() < 2.0 * dt + 0.021 + 1e-9  # the walk's own step plus at most a fade step: no jump
+    # for a few frames in between: the pelvis stays put meanwhile, and rides with it again, faded in, when it is back
+    fed = _walk(TrackingState(), range(20, 40), head_lost)
+    steps = np.linalg.norm(np.diff(np.array([f for f, _, _ in fed]), axis=0), axis=1)
+    assert steps.max() < 2.0 / 60 + 0.021 + 1e-9  # the walk's own step plus at most a fade step: no jump
