@@ -149,7 +149,7 @@ def export_model(checkpoint: str | Path | Loaded, out_dir: str | Path, *, dynami
     if reach:
         inputs, names, outputs = (*inputs, torch.full((6,), 0.5, dtype=torch.float64)), names + [mm.IN_REACH_WEIGHT], \
             mm.REACH_TICK_OUTPUTS
-    if smoothing:  # an example where it filters (alpha_min 0.5, a neighbouring pose)
+    if smoothing:  # an example with the filter on (alpha_min 0.5, from the identity pose)
         prev = torch.zeros(N_JOINTS, 4)
         prev[:, 0] = 1.0
         inputs, names = (*inputs, prev, torch.full((1,), 0.5)), names + [mm.IN_SMOOTH_PREV, mm.IN_SMOOTH_ALPHA]

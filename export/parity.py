@@ -166,10 +166,11 @@ def reach_parity(session, pos: np.ndarray, rot: np.ndarray, offsets: np.ndarray,
     step = ReachStep(np.asarray(offsets, dtype=float))
     o = np.asarray(offsets, dtype=float)
     worst_mm = worst_deg = 0.0
+    smoothing = mm.IN_SMOOTH_PREV in {x.name for x in session.get_inputs()}
     for i in range(len(pos)):
         feed = {mm.IN_WINDOW_POS: pos[i], mm.IN_WINDOW_ROT: rot[i], mm.IN_OFFSETS: np.asarray(offsets, np.float32)[None],
                 **dict(zip(names, feats))}
-        if mm.IN_SMOOTH_PREV in {x.name for x in session.get_inputs()}:
+        if smoothing:
             feed.update(_smoothing_off())
         for w in (0.0, *weights):
             wv = rng.uniform(0.0, 1.0, 6) if w is None else np.full(6, w)

@@ -29,7 +29,7 @@ from model import metrics
 from tracker_daemon.app.session import calibrate_from_stream, make_engine
 from tracker_daemon.backends.replay import ReplayBackend
 from tracker_daemon.daemon import Daemon
-from tracker_daemon.engines.smoothing import DEFAULT_SMOOTHING
+from tracker_daemon.engines.smoothing import DEFAULT_SMOOTHING, chain_smoothing
 from tracker_daemon.files.atomic import write_atomic
 from tracker_daemon.kinematics import quat
 from tracker_daemon.kinematics.skeleton import JOINT_INDEX
@@ -84,9 +84,8 @@ def _chain(log_path: Path, engine_kind: str, model: Path, reach: bool = True, sm
 
 
 def _smoothing(reach: bool, smoothing: float | None) -> float:
-    """The pose smoothing of a run: as given, else the daemon's default with the reach and none without
-    it (``--reach off``: the paper's chain, the learned IK's pose as it is)."""
-    return float(smoothing) if smoothing is not None else DEFAULT_SMOOTHING if reach else 0.0
+    """The pose smoothing of a run: as given, else the daemon's (``smoothing.chain_smoothing``)."""
+    return float(smoothing) if smoothing is not None else chain_smoothing(reach)
 
 
 def score_log(log_path: Path, engine_kind: str, model: Path = DEFAULT_MODEL_DIR, reach: bool = True,

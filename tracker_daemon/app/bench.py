@@ -33,7 +33,7 @@ from tracker_daemon.app.session import (
 from tracker_daemon.app.status import StatusLine
 from tracker_daemon.backends.factory import make_backend
 from tracker_daemon.daemon import Daemon
-from tracker_daemon.engines.smoothing import DEFAULT_SMOOTHING
+from tracker_daemon.engines.smoothing import chain_smoothing
 from tracker_daemon.files.atomic import check_output_path
 from tracker_daemon.stats import rss_bytes, write_json_atomic
 
@@ -100,7 +100,7 @@ def run_bench(args: argparse.Namespace) -> int:
     problem = check_output_path(args.json, "--json")
     if problem:
         raise UserError(problem)
-    engine = make_engine(args.engine, args.model, args.threads, DEFAULT_SMOOTHING if args.reach == "on" else 0.0)
+    engine = make_engine(args.engine, args.model, args.threads, chain_smoothing(args.reach == "on"))
     check_rate_matches_model(engine, args.rate)
     backend.open()
     if args.calibration:

@@ -20,7 +20,7 @@ import yaml
 
 from calibration.file import default_calibration_path
 from tracker_daemon.backends.factory import BACKENDS
-from tracker_daemon.engines.smoothing import DEFAULT_SMOOTHING
+from tracker_daemon.engines.smoothing import DEFAULT_SMOOTHING, chain_smoothing
 from tracker_daemon.files.yaml_loader import error_line, load_yaml
 from tracker_daemon.outputs import DEFAULT_PORTS, OUTPUT_ALIASES, output_kinds
 from tracker_daemon.outputs.osc_sender import host_name_problem
@@ -91,7 +91,7 @@ class DaemonConfig:
     @property
     def engine_smoothing(self) -> float:
         """The pose smoothing the engine runs with: none with ``reach: false`` (the paper's chain)."""
-        return float(self.smoothing) if self.reach else 0.0
+        return chain_smoothing(self.reach, self.smoothing)
 
     def validate(self, where: str = "") -> "DaemonConfig":
         w = f"{where}: " if where else ""

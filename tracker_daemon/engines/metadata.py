@@ -38,8 +38,8 @@ Three graphs make one model (see ``benchmarks/inference.md``):
   groups of K windows of one moment, element k of a group giving its frame W-1-k.
 
 Format version 2 is the one with the tick graph, 3 the one whose tick graph may carry the reach
-step, 4 the one whose tick graph may also carry the pose smoothing (all three read); version-1 files (the network as the real-time graph) are refused: re-export the
-checkpoint with ``sparseposer-export``.
+step, 4 the one whose tick graph may also carry the pose smoothing (all three read); version-1 files
+(the network as the real-time graph) are refused: re-export the checkpoint with ``sparseposer-export``.
 """
 from __future__ import annotations
 

@@ -287,12 +287,7 @@ class OnnxPoseEngine:
 
     def infer(self, sparse_pos: np.ndarray, sparse_rot: np.ndarray) -> np.ndarray:
         """Local rotations (J, 4) of the current (last) frame, the network's: one session.run."""
-        feed = self._window(sparse_pos, sparse_rot)
-        if self.smoothing_settings is None:
-            local = self._run(self._local_only, feed)[0]
-        else:
-            local = self._run_smoothed(self._local_only, feed)[0]
-            self._keep_smoothed(local)
+        local = self._run_tick(self._local_only, self._window(sparse_pos, sparse_rot))[0]
         self._prev = local = _aligned(local.astype(np.float64), self._prev)
         return local
 
@@ -306,27 +301,28 @@ class OnnxPoseEngine:
         feed = self._window(sparse_pos, sparse_rot)
         feed[IN_REACH_WEIGHT] = self._weights(reach_weight)
         try:
-            if self.smoothing_settings is None:
-                net, reached = self._run(self._both, feed)
-            else:
-                net, reached = self._run_smoothed(self._both, feed)
-                self._keep_smoothed(net)
+            net, reached = self._run_tick(self._both, feed)
         finally:
             feed[IN_REACH_WEIGHT] = self._no_reach  # the feed's default for the other calls
         self._prev = net = _aligned(net.astype(np.float64), self._prev)
         self._prev_reached = reached = _aligned(reached.astype(np.float64), self._prev_reached)
         return net, reached
 
-    def _run_smoothed(self, names: list[str], feed: dict[str, np.ndarray]) -> list[np.ndarray]:
-        """One run with the filter on, from its last output (none yet: passed through, and it starts)."""
+    def _run_tick(self, names: list[str], feed: dict[str, np.ndarray]) -> list[np.ndarray]:
+        """A tick's run (``names[0]``: the network's pose): with the smoothing in the graph, the filter on
+        from its last output (none yet: passed through, and it starts), and this output kept as its past."""
+        if self.smoothing_settings is None:
+            return self._run(names, feed)
         if self._smoothed is not None:
             feed[IN_SMOOTH_PREV] = self._smoothed
             feed[IN_SMOOTH_ALPHA] = self._alpha_on
         try:
-            return self._run(names, feed)
+            outs = self._run(names, feed)
         finally:
             feed[IN_SMOOTH_PREV] = self._identity
             feed[IN_SMOOTH_ALPHA] = self._alpha_off
+        self._keep_smoothed(outs[0])
+        return outs
 
     def _keep_smoothed(self, local: np.ndarray) -> None:
         # a pose that is not finite must not become the filter's past for good: it starts afresh instead

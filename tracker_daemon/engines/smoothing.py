@@ -23,6 +23,12 @@ DEFAULT_SMOOTHING = 0.5  # 1 - min_alpha: chosen on synthesized logs of training
 OPEN_CHORD = 0.05  # |q - prev| at which a joint passes unfiltered
 
 
+def chain_smoothing(reach: bool, smoothing: float = DEFAULT_SMOOTHING) -> float:
+    """The smoothing a chain runs with: ``smoothing`` with the reach step, none without it (``--reach off``
+    is the paper's chain, the learned IK's pose as it is)."""
+    return float(smoothing) if reach else 0.0
+
+
 def min_alpha(smoothing: float) -> float:
     """The filter's alpha for a still joint from the user's ``smoothing`` in [0, 1)."""
     s = float(smoothing)
