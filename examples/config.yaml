@@ -46,6 +46,11 @@ reach: true
 # reach: false (the paper's chain).
 smoothing: 0.5
 
+# Right after calibration, while every device is still where the calibration saw it (within 2 cm), the
+# body is the calibration's own T-pose; it is let go for good as you move (2-8 cm) or a device stops
+# tracking. Off with reach: false (the paper's chain).
+calibration_hold: true
+
 # The plausibility gate: a device pose is believed only if its rotation is a rotation and it is
 # within room_m of the tracking-space origin, within body_reach_m of the headset (body devices), and
 # no faster than max_device_speed_m_s from its last believed pose. Anything else counts as lost

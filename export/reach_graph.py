@@ -8,15 +8,16 @@ The same arithmetic as the numpy step, in float64, with its branches as selectio
   slerp from identity as one power of a quaternion), each carrying the chain above its joint
   along; the head takes the headset's rotation; the spine eases with the head's weight;
 * limbs, the four at once (arms first): the FK from the eased spine (a leg's "shoulder" is an
-  identity joint with no offset), ``analytic_ik.two_bone_ik`` with the network's elbow or knee
+  identity joint with no offset), the arms' clavicle turn for a controller out of reach
+  (``reach.shoulder_turn``: its two arccos as float32 atans), ``analytic_ik.two_bone_ik`` with the network's elbow or knee
   as the pole, the two swings, the hand on the controller's rotation or the toes on the foot
-  tracker's, the forearm's share of the hand's twist (arms), and each limb's easing slerp;
+  tracker's (the foot turned with them), the forearm's share of the hand's twist (arms), and each limb's easing slerp;
 * the guards for degenerate vectors (a zero aim, opposite directions, a zero bone) are
   ``torch.where``; a weight of 0 passes the network's rotations through untouched, and with
   every weight 0 the solve is skipped altogether (``torch.cond``: an ONNX If).
 
 Quaternion products are the MatMul forms of ``export/tick_graph.py`` (same-shape operands, or a
-single row against a few). What it costs is onnxruntime's per-node overhead on its ~760 tiny
+single row against a few). What it costs is onnxruntime's per-node overhead on its ~880 tiny
 nodes (the head's CCD about half of them): about half the numpy step's time. Two traps of the
 toolchain, kept out: onnxruntime's CPU kernels have no double Atan or Acos (:func:`_atan` is
 float32), and the exporter's optimiser drops a scalar below 1e-8 added to a tensor as "x + 0"
@@ -31,6 +32,9 @@ import torch.nn as nn
 from export.tick_graph import product_matrices
 from tracker_daemon.engines.reach import (
     JOINTS_OF_SENSOR,
+    SHOULDER_GAIN,
+    SHOULDER_PLANE,
+    SHOULDER_REACH,
     SPINE,
     SPINE_SHARE,
     TWIST_TAPER_FROM,
@@ -98,12 +102,14 @@ class ReachGraph(nn.Module):
     """local (J, 4) the network's rotations, target_pos (6, 3) and target_rot (6, 4) float64 the
     sensors' fed joints (the root at target_pos[0]), offsets (J, 3) the user's skeleton, weight
     (6,) float64 per sensor -> local rotations (J, 4) float64 with the reach applied:
-    ``ReachStep(offsets, legs=, head_passes=, twist_share=).solve(local, target_pos[0], target_pos,
+    ``ReachStep(offsets, legs=, head_passes=, twist_share=, shoulder_turn_deg=).solve(local, target_pos[0], target_pos,
     target_rot, weight)``."""
 
-    def __init__(self, legs: bool = True, head_passes: int = 3, twist_share: float = 0.5) -> None:
+    def __init__(self, legs: bool = True, head_passes: int = 3, twist_share: float = 0.5,
+                 shoulder_turn_deg: float = 20.0) -> None:
         super().__init__()
         self.legs, self.head_passes, self.twist_share = bool(legs), int(head_passes), float(twist_share)
+        self.shoulder_most = float(np.radians(shoulder_turn_deg))
         mats = product_matrices()
         for k, v in mats.items():
             self.register_buffer(k, _f64(v))
@@ -140,8 +146,13 @@ class ReachGraph(nn.Module):
         self.register_buffer("path_off", _long(steps.reshape(-1)))
         self.register_buffer("tri", _f64(np.tril(np.ones((depth, depth)))))
         self.register_buffer("toes_idx", _long([_NONE if limb.toes is None else limb.toes for limb in order]))
+        shoulders = [limb.shoulder for limb in order[: self.n_arms]]
+        if any(path[-4] != sh for path, sh in zip(paths, shoulders)):
+            raise ValueError("reach graph: an arm's upper joint is not on its shoulder")
+        self.register_buffer("shoulder_idx", _long(shoulders))
         self.register_buffer("fallback_pole", _f64([limb.fallback_pole for limb in order]))
         self.register_buffer("is_leg", torch.tensor([[limb.toes is not None] for limb in order]))
+        self.register_buffer("is_arm", torch.tensor([[limb.toes is None] for limb in order]))
         sensors = [limb.sensor for limb in order]
         self.register_buffer("limb_sensor", _long(sensors))
         self.register_buffer("share", _f64([[self.twist_share]] * self.n_arms))
@@ -150,14 +161,15 @@ class ReachGraph(nn.Module):
             serve[[limb.sensor for limb in order if limb.toes is not None]] = 0.0
         self.register_buffer("serve", _f64(serve))
         # the output: each joint from the network (rows 0..J-1), the spine (J..J+3) or the limbs
-        # (J+4..: the uppers, lowers and ends of the four limbs, then the legs' toes)
-        limb_rows = [*steps[-3], *steps[-2], *steps[-1], *(limb.toes for limb in order if limb.toes is not None)]
+        # (J+4..: the uppers, lowers and ends of the four limbs, then the legs' toes, then the arms' shoulders)
+        limb_rows = [*steps[-3], *steps[-2], *steps[-1], *(limb.toes for limb in order if limb.toes is not None),
+                     *shoulders]
         pick = list(range(N_JOINTS))
         for r, j in enumerate(spine_rows + limb_rows):
             pick[j] = N_JOINTS + r
         self.register_buffer("pick", _long(pick))
         self.register_buffer("limb_rows", _long(limb_rows))
-        row_sensor = sensors * 3 + sensors[self.n_arms:]
+        row_sensor = sensors * 3 + sensors[self.n_arms:] + sensors[: self.n_arms]
         self.register_buffer("row_weight", _long(row_sensor))
         jw = [N_SENSORS] * N_JOINTS  # per joint, its sensor's weight (index 6: a constant 1)
         for j in spine_rows:
@@ -167,6 +179,9 @@ class ReachGraph(nn.Module):
         self.register_buffer("joint_weight", _long(jw))
         if sorted(spine_rows) != sorted(JOINTS_OF_SENSOR[HEAD].tolist()):
             raise ValueError("reach graph: the head's joints differ from the numpy step's")
+        for k in sensors:
+            if sorted(j for j, r in zip(limb_rows, row_sensor) if r == k) != sorted(JOINTS_OF_SENSOR[k].tolist()):
+                raise ValueError("reach graph: a limb's joints differ from the numpy step's")
 
     # ------------------------------------------------------------------ quaternion algebra
 
@@ -208,9 +223,8 @@ class ReachGraph(nn.Module):
         dot, c, lengths = torch.split(g, [1, 3, 2], dim=-1)
         x = torch.sqrt(torch.prod(lengths, dim=-1, keepdim=True)) + dot  # |a||b| + a.b
         nc = torch.linalg.vector_norm(c, dim=-1, keepdim=True)
-        nq = torch.linalg.vector_norm(torch.cat([x, c], dim=-1), dim=-1, keepdim=True)
-        # between(a, b) is (x, c) / |(x, c)|, of half angle h: tan(h / 2) = |c| / (|(x, c)| + x)
-        part = (2.0 * share) * _atan(nc / torch.clamp_min(nq + x, 1e-300))
+        # between(a, b) is (x, c) / |(x, c)|, of half angle h = atan(|c| / x) (x >= 0: |a||b| >= -a.b)
+        part = share * _atan(nc / torch.clamp_min(x, 1e-300))
         turn = torch.cat([torch.cos(part), torch.sin(part) * c / torch.clamp_min(nc, 1e-300)], dim=-1)
         return torch.where(torch.amin(lengths, dim=-1, keepdim=True) >= 1e-12, turn, self.identity)
 
@@ -243,7 +257,7 @@ class ReachGraph(nn.Module):
         root = target_pos[0:1]
         spine = self._head(net, root, target_pos[HEAD : HEAD + 1], target_rot[HEAD : HEAD + 1], o)
         spine = self.slerp(net[self.spine_rows], spine, w[HEAD : HEAD + 1])
-        solved = self._limbs(net, spine, root, target_pos, target_rot, o)
+        solved = self._limbs(raw, net, spine, root, target_pos, target_rot, o)
         solved = self.slerp(net[self.limb_rows], solved, w[self.row_weight])
         out = torch.index_select(torch.cat([raw, spine, solved], dim=0), 0, self.pick)
         # every joint of a sensor at weight 0: the network's rotation as it came, bit for bit
@@ -270,8 +284,9 @@ class ReachGraph(nn.Module):
         children = torch.cat([R, tq], dim=0)  # S, C, N, the headset's joint
         return self.normalize(self.mul(parents, children, sa="sa_conj"))
 
-    def _limbs(self, net, spine, root, tp, tq, o) -> torch.Tensor:
-        """The limbs' solved rotations: uppers (4), lowers (4), ends (4), the legs' toes (2)."""
+    def _limbs(self, raw, net, spine, root, tp, tq, o) -> torch.Tensor:
+        """The limbs' solved rotations: uppers (4), lowers (4), ends (4), the legs' toes (2), the arms'
+        shoulders (2)."""
         r0 = net[0:1]
         n = len(self.limb_sensor)
         L = torch.index_select(torch.cat([net, self.identity, spine], dim=0), 0, self.path_rot).reshape(self.depth, n, 4)
@@ -285,26 +300,68 @@ class ReachGraph(nn.Module):
         g0, g1, g2, g3 = G[-4:]  # the upper's parent, upper, lower, end
         a, p_lower, p_end = P[-3], P[-2], P[-1]
         t_pos, t_rot = tp[self.limb_sensor], tq[self.limb_sensor]
-        end_rot = torch.where(self.is_leg, g3, t_rot)  # the hand takes the controller's; the foot keeps its own
+        # the hand takes the controller's rotation; the foot the foot tracker's, less the network's bend of the toes
+        toes_net = torch.index_select(torch.cat([net, self.identity], dim=0), 0, self.toes_idx)
+        end_rot = torch.where(self.is_leg, self.normalize(self.mul(t_rot, toes_net, sb="sb_conj")), t_rot)
         target = t_pos - self.rotate(end_rot, torch.index_select(ext_o, 0, self.toes_idx))  # (arms: no offset)
         l1 = torch.linalg.vector_norm(O[-2 * n : -n], dim=-1, keepdim=True)
         l2 = torch.linalg.vector_norm(O[-n:], dim=-1, keepdim=True)
-        u1, u2 = self._two_bone(a, target, l1, l2, p_lower - a)
-        swing1 = self.between(p_lower - a, u1)
+        na = self.n_arms
+        shoulder = torch.index_select(raw, 0, self.shoulder_idx)  # (no turn: as the network gave it)
+        pole = p_lower - a
+        if self.shoulder_most > 0:
+            # the clavicle's world turn (identity for the legs: their "shoulder" row is the root), folded into
+            # the first swing: the upper arm's joint and the elbow's direction are turned, the rest follows
+            # from swing1 * turn
+            s = P[-4]
+            turn, on = self._shoulder_turn(s, a, target, (l1 + l2) * SHOULDER_REACH)
+            turned, pole = torch.split(self.rotate(torch.cat([turn, turn], dim=0), torch.cat([a - s, pole], dim=0)),
+                                       [n, n], dim=0)
+            a = s + turned
+            g0 = self.mul(turn, g0)
+            # (a product of unit quaternions: unit to 1e-16, as the numpy step's normalised one)
+            shoulder = torch.where(on[:na], self.mul(G[-5], g0, sa="sa_conj")[:na], shoulder)
+        u1, u2 = self._two_bone(a, target, l1, l2, pole)
+        swing1 = self.between(pole, u1)
+        if self.shoulder_most > 0:
+            swing1 = self.mul(swing1, turn)
         g_upper = self.mul(swing1, g1)
         swing2 = self.between(self.rotate(swing1, p_end - p_lower), u2)
         g_lower = self.mul(swing2, self.mul(swing1, g2))
         upper = self.mul(g0, g_upper, sa="sa_conj")
         lower = self.mul(g_upper, g_lower, sa="sa_conj")
         end = self.mul(g_lower, end_rot, sa="sa_conj")
-        na = self.n_arms
-        toes = self.mul(g3[na:], t_rot[na:], sa="sa_conj")
+        toes = self.mul(end_rot[na:], t_rot[na:], sa="sa_conj")
         if self.twist_share > 0:
             arm_lower, arm_end = self._share_twist(lower[:na], self.normalize(end[:na]), O[-n:][:na])
             lower = torch.cat([arm_lower, lower[na:]], dim=0)
             end = torch.cat([arm_end, end[na:]], dim=0)
         # (numpy normalises each product on the way; products of unit quaternions stay unit to 1e-16)
-        return self.normalize(torch.cat([upper, lower, end, toes], dim=0))
+        return torch.cat([self.normalize(torch.cat([upper, lower, end, toes], dim=0)), shoulder], dim=0)
+
+    def _shoulder_turn(self, s, a, target, reach) -> tuple[torch.Tensor, torch.Tensor]:
+        """``reach.shoulder_turn`` on the limbs (the legs never turn): shoulder joints, upper-arm joints,
+        wrist targets (n, 3), reach (n, 1) -> the world turns (n, 4) (identity where none) and where there
+        is one (n, 1)."""
+        u, v = a - s, target - s
+        g = self.pair(torch.cat([u, v], dim=-1))
+        dot, normal, lengths = torch.split(g, [1, 3, 2], dim=-1)
+        c, t = torch.split(torch.sqrt(lengths), [1, 1], dim=-1)
+        n = torch.linalg.vector_norm(normal, dim=-1, keepdim=True)
+        ct = c * t
+        # both angles as atans (no double Acos here), in one: phi = 2 atan(|u x v| / (|u||v| + u.v)) and
+        # arccos(x) = 2 atan(sqrt((1 - x) / (1 + x))) (x = -1: atan(inf), pi / 2); a zero clavicle or
+        # target, or the two opposite, make NaNs here, and ``on`` false: no turn
+        x = torch.clamp((torch.sum(lengths, dim=-1, keepdim=True) - reach * reach) / (2.0 * ct), -1.0, 1.0)
+        phi, psi = torch.split(_atan(torch.cat([n / (ct + dot), torch.sqrt((1.0 - x) / (1.0 + x))], dim=-1)),
+                               [1, 1], dim=-1)  # (halves of the angles: the turn's quaternion wants half of it)
+        overshoot = torch.linalg.vector_norm(target - a, dim=-1, keepdim=True) - reach
+        most = self.shoulder_most
+        ramp = (0.5 * most) * torch.tanh(overshoot * (SHOULDER_GAIN / most) / c)  # (half the ramp)
+        on = (n > SHOULDER_PLANE * ct) & (phi > psi) & self.is_arm
+        half = torch.where(on, torch.minimum(phi - psi, ramp), torch.zeros_like(phi))
+        turn = torch.cat([torch.cos(half), torch.sin(half) * normal / torch.clamp_min(n, 1e-300)], dim=-1)
+        return turn, on
 
     def _two_bone(self, a, target, l1, l2, pole) -> tuple[torch.Tensor, torch.Tensor]:
         """``analytic_ik.two_bone_ik``'s bone directions (n, 3) each."""

@@ -52,8 +52,8 @@ class LogScore:
     per_joint: dict[str, list[float]] = field(default_factory=dict)
 
 
-def _chain(log_path: Path, engine_kind: str, model: Path, reach: bool = True, smoothing: float | None = None
-           ) -> tuple[GroundTruth, dict[str, np.ndarray], Daemon]:
+def _chain(log_path: Path, engine_kind: str, model: Path, reach: bool = True, smoothing: float | None = None,
+           calibration_hold: bool = True) -> tuple[GroundTruth, dict[str, np.ndarray], Daemon]:
     """Replay one log through the daemon's chain: per sent frame, its GT index, the body, the targets."""
     gt = load_ground_truth(log_path)
     backend = ReplayBackend(log_path, realtime=False, on_error="skip")
@@ -61,7 +61,7 @@ def _chain(log_path: Path, engine_kind: str, model: Path, reach: bool = True, sm
     calibration, _ = calibrate_from_stream(backend)
     rows: dict[str, list] = {k: [] for k in ("i", "pos", "rot", "local", "root", "target", "valid")}
     engine = make_engine(engine_kind, model, smoothing=_smoothing(reach, smoothing))
-    daemon = Daemon(backend, calibration, engine, [], paced=False, reach=reach)
+    daemon = Daemon(backend, calibration, engine, [], paced=False, reach=reach, calibration_hold=calibration_hold)
 
     def on_tick(r) -> None:
         if r.frame is None:
@@ -89,8 +89,8 @@ def _smoothing(reach: bool, smoothing: float | None) -> float:
 
 
 def score_log(log_path: Path, engine_kind: str, model: Path = DEFAULT_MODEL_DIR, reach: bool = True,
-              smoothing: float | None = None) -> LogScore:
-    gt, run, _ = _chain(log_path, engine_kind, model, reach, smoothing)
+              smoothing: float | None = None, calibration_hold: bool = True) -> LogScore:
+    gt, run, _ = _chain(log_path, engine_kind, model, reach, smoothing, calibration_hold)
     idx = run["i"]
     motion = idx >= gt.motion_start
     gpos, grot = gt.positions[idx], gt.rotations[idx]
@@ -124,6 +124,8 @@ def score_log(log_path: Path, engine_kind: str, model: Path = DEFAULT_MODEL_DIR,
     label = engine_kind if reach else f"{engine_kind} (reach off)"
     if engine_kind == "onnx" and smoothing is not None and smoothing != _smoothing(reach, None):
         label += f" (smoothing {smoothing:g})"
+    if reach and not calibration_hold:
+        label += " (no calibration hold)"
     return LogScore(str(log_path), label, v, {k: [float(x) for x in a] for k, a in m.per_joint.items()})
 
 
@@ -149,6 +151,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--smoothing", type=float, default=None, metavar="S",
                    help=f"the pose smoothing before the reach, 0 (off) to below 1 (default {DEFAULT_SMOOTHING} with "
                         "the reach, 0 without it)")
+    p.add_argument("--calibration-hold", choices=("on", "off"), default="on",
+                   help="the calibration T-pose while the user stands in it (tracking/calibration_hold.py; default "
+                        "on, off with --reach off)")
     p.add_argument("--json", type=Path, default=None, help="write the scores here")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -157,7 +162,8 @@ def main(argv: list[str] | None = None) -> int:
     for i, lp in enumerate(args.logs):
         for e in engines:
             print(f"[{i + 1}/{len(args.logs)}] {lp.name} {e} ...", flush=True)
-            scores.append(score_log(lp, e, args.model, reach=args.reach == "on", smoothing=args.smoothing))
+            scores.append(score_log(lp, e, args.model, reach=args.reach == "on", smoothing=args.smoothing,
+                                    calibration_hold=args.calibration_hold == "on"))
     print(format_scores(scores))
     if args.json:
         write_atomic(args.json, json.dumps([s.__dict__ for s in scores], indent=2) + "\n")

@@ -60,7 +60,7 @@ def test_it_moves_only_the_limbs_of_tracking_devices():
     tp, tq = _targets(net, 0.1, 8)
     tracking = np.array([True, True, True, False, False, True])  # headset and left controller not tracking
     out = ReachStep(REFERENCE_OFFSETS, ease_frames=1).apply(net, ROOT, tp, tq, tracking)
-    untouched = [J["Hips"], J["Spine"], J["Chest"], J["Neck"], J["Head"], J["LeftShoulder"], J["RightShoulder"],
+    untouched = [J["Hips"], J["Spine"], J["Chest"], J["Neck"], J["Head"], J["LeftShoulder"],
                  *LIMB_CHAINS["left_arm"]]
     np.testing.assert_allclose(out[untouched], net[untouched])
     moved = [j for j in LIMB_CHAINS["right_arm"][1:]]
@@ -161,7 +161,7 @@ def test_apply_is_the_weights_update_then_the_solve():
         np.testing.assert_array_equal(w, a.weight)
         np.testing.assert_array_equal(b.solve(net, ROOT, tp, tq, w), want)
     assert b.solve(net, ROOT, tp, tq, np.zeros(6)) is net  # nothing to do: the network's pose itself
-    assert a.settings() == {"legs": True, "head_passes": 3, "twist_share": 0.5}
+    assert a.settings() == {"legs": True, "head_passes": 3, "twist_share": 0.5, "shoulder_turn_deg": 20.0}
 
 
 def test_the_forearm_never_turns_over_as_the_controller_rolls_through_a_half_turn():
@@ -180,3 +180,100 @@ def test_the_forearm_never_turns_over_as_the_controller_rolls_through_a_half_tur
         if prev is not None:  # one degree of controller roll moves the forearm by about half a degree, never more
             assert np.degrees(quat.angle_between(out[lower], prev)) < 2.0, roll
         prev = out[lower]
+
+
+def _arm_reach(hand: str) -> float:
+    side = hand[: -len("Hand")]
+    return float(np.linalg.norm(REFERENCE_OFFSETS[J[side + "LowerArm"]]) + np.linalg.norm(REFERENCE_OFFSETS[J[hand]]))
+
+
+def _beyond_reach(net: np.ndarray, k: int, hand: str, beyond: float, direction: np.ndarray) -> np.ndarray:
+    """A target ``beyond`` metres further than the arm reaches from its upper-arm joint, towards
+    ``direction`` (the network's pose, left as it is: run with the headset not tracking, so that the
+    spine and the shoulders on it stay where the network has them)."""
+    pos, _ = forward_kinematics_frame(net, ROOT, REFERENCE_OFFSETS)
+    side = hand[: -len("Hand")]
+    return pos[J[side + "UpperArm"]] + (_arm_reach(hand) + beyond) * direction / np.linalg.norm(direction)
+
+
+NO_HEAD = np.array([True, True, True, False, True, True])
+
+
+def test_a_controller_just_out_of_the_arms_reach_turns_the_clavicle_and_the_hand_is_on_it():
+    """The network holds the clavicles a little low: the controller is a few millimetres beyond the
+    arm; the shoulder takes the rest, the hand lands on the controller in position and rotation. Further
+    out the turn is held to its ramp (gentle, so the shoulder does not shake) and the hand gets most of
+    the way."""
+    net = _pose(2)
+    tp, tq = _targets(net, 0.05, 3)
+    for k, hand, side in ((4, "LeftHand", 1.0), (5, "RightHand", -1.0)):
+        for beyond in (0.003, 0.008, 0.02):
+            targets = tp.copy()
+            targets[k] = _beyond_reach(net, k, hand, beyond, np.array([0.4 * side, 0.3, 0.8]))  # (across the clavicle)
+            out = ReachStep(REFERENCE_OFFSETS, ease_frames=1).apply(net, ROOT, targets, tq, NO_HEAD)
+            pos, rot = forward_kinematics_frame(out, ROOT, REFERENCE_OFFSETS)
+            miss = np.linalg.norm(pos[J[hand]] - targets[k])
+            if beyond < 0.01:
+                assert miss < 1e-6, (hand, beyond)
+            else:  # the arm straight: without the shoulder it would miss by all 2 cm
+                assert miss < 0.35 * beyond, (hand, beyond, miss)
+            assert np.degrees(quat.angle_between(rot[J[hand]], tq[k])) < 1e-4
+            shoulder = J[hand[: -len("Hand")] + "Shoulder"]
+            turned = np.degrees(quat.angle_between(out[shoulder], net[shoulder]))
+            assert 0.0 < turned <= 20.0 + 1e-9, (hand, beyond, turned)
+            other = J[("Right" if hand.startswith("Left") else "Left") + "Shoulder"]
+            np.testing.assert_array_equal(out[other], net[other])  # its controller is within reach
+
+
+def test_the_clavicle_turns_at_most_its_limit_and_the_arm_then_points_straight_at_the_target():
+    net = _pose(4)
+    tp, tq = _targets(net, 0.05, 5)
+    tp[4] = _beyond_reach(net, 4, "LeftHand", 0.4, np.array([0.6, 0.6, 0.4]))
+    out = ReachStep(REFERENCE_OFFSETS, ease_frames=1).apply(net, ROOT, tp, tq, NO_HEAD)
+    turned = np.degrees(quat.angle_between(out[J["LeftShoulder"]], net[J["LeftShoulder"]]))
+    assert abs(turned - 20.0) < 1e-6
+    pos, _ = forward_kinematics_frame(out, ROOT, REFERENCE_OFFSETS)
+    arm = pos[J["LeftHand"]] - pos[J["LeftUpperArm"]]
+    assert abs(np.linalg.norm(arm) - _arm_reach("LeftHand")) < 1e-6
+    to_target = tp[4] - pos[J["LeftUpperArm"]]
+    assert np.degrees(quat.angle_between(quat.between(arm, to_target), quat.identity(()))) < 1e-3
+    off = ReachStep(REFERENCE_OFFSETS, ease_frames=1, shoulder_turn_deg=0.0).apply(net, ROOT, tp, tq, NO_HEAD)
+    np.testing.assert_array_equal(off[J["LeftShoulder"]], net[J["LeftShoulder"]])  # 0: never
+
+
+def test_a_controller_moving_out_of_reach_and_back_moves_the_shoulder_and_hand_without_a_jump():
+    net = _pose(6)
+    tp, tq = _targets(net, 0.05, 7)
+    shoulder, hand = J["RightShoulder"], J["RightHand"]
+    prev_pos, prev_sh, turned = None, None, []
+    for beyond in np.concatenate([np.linspace(-0.03, 0.06, 91), np.linspace(0.06, -0.03, 91)]):  # 1 mm a frame
+        targets = tp.copy()
+        targets[5] = _beyond_reach(net, 5, "RightHand", beyond, np.array([-0.5, -0.4, 0.5]))
+        out = ReachStep(REFERENCE_OFFSETS, ease_frames=1).apply(net, ROOT, targets, tq, NO_HEAD)
+        p = forward_kinematics_frame(out, ROOT, REFERENCE_OFFSETS)[0][hand]
+        turned.append(np.degrees(quat.angle_between(out[shoulder], net[shoulder])))
+        if prev_pos is not None:
+            assert np.linalg.norm(p - prev_pos) < 0.0015  # the hand follows its 1 mm steps
+            # the clavicle turns with the overshoot, never in one step: at most its ramp's 1.6 degrees per
+            # millimetre (1.5 / a 5.3 cm clavicle), up to its 20 degrees
+            assert np.degrees(quat.angle_between(out[shoulder], prev_sh)) < 2.0
+        prev_pos, prev_sh = p, out[shoulder]
+    turned = np.array(turned)
+    assert turned[:30].max() == 0.0 and turned[-30:].max() == 0.0  # within reach: the network's own shoulder
+    assert turned.max() > 10.0
+
+
+def test_the_foot_turns_with_its_tracker_and_keeps_the_networks_bend_of_the_toes():
+    net = _pose(8)
+    tp, tq = _targets(net, 0.05, 9)
+    for k, side in ((1, "Left"), (2, "Right")):
+        turned = tq.copy()
+        turned[k] = quat.normalize(quat.mul(quat.from_axis_angle(np.array([0.0, 1.0, 0.0]), np.radians(20.0)), tq[k]))
+        a = ReachStep(REFERENCE_OFFSETS).apply(net, ROOT, tp, tq, np.ones(6, dtype=bool))
+        b = ReachStep(REFERENCE_OFFSETS).apply(net, ROOT, tp, turned, np.ones(6, dtype=bool))
+        toes, foot = J[side + "Toes"], J[side + "Foot"]
+        np.testing.assert_allclose(np.abs(np.sum(a[toes] * net[toes])), 1.0, atol=1e-9)  # the network's bend
+        pa, ra = forward_kinematics_frame(a, ROOT, REFERENCE_OFFSETS)
+        pb, rb = forward_kinematics_frame(b, ROOT, REFERENCE_OFFSETS)
+        assert np.linalg.norm(pb[toes] - tp[k]) < 1e-6  # still on the tracker's joint
+        assert abs(np.degrees(quat.angle_between(rb[foot], ra[foot])) - 20.0) < 1e-6  # the foot turned with it

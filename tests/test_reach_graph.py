@@ -107,7 +107,7 @@ def test_weight_zero_leaves_the_networks_rotations_bit_for_bit(reach_session):
     assert np.array_equal(reach_session(net, tp, tq, np.zeros(6)), net)
     w = np.array([1.0, 0.0, 1.0, 0.0, 0.0, 1.0])  # left foot, headset and left controller not tracking
     got = reach_session(net, tp, tq, w)
-    untouched = [J["Hips"], J["Spine"], J["Chest"], J["Neck"], J["Head"], J["LeftShoulder"], J["RightShoulder"],
+    untouched = [J["Hips"], J["Spine"], J["Chest"], J["Neck"], J["Head"], J["LeftShoulder"],
                  J["LeftUpperArm"], J["LeftLowerArm"], J["LeftHand"], J["LeftUpperLeg"], J["LeftLowerLeg"],
                  J["LeftFoot"], J["LeftToes"]]
     assert np.array_equal(got[untouched], net[untouched])
@@ -125,10 +125,20 @@ def test_out_of_reach_and_degenerate_targets_agree_with_numpy(reach_session):
     on_joints = tp.copy()
     on_joints[5] = pos[J["RightUpperArm"]]  # the controller on the shoulder: no direction to reach in
     on_joints[3] = pos[J["Chest"]]  # the headset's joint on the chest joint: that CCD turn has no aim
-    for targets in (far, on_joints):
+    # a controller a centimetre beyond the arm's reach, across the clavicle: the shoulder turns (the
+    # headset on the network's own head, so that the spine and the shoulders stay where they are)
+    edge, edge_rot = tp.copy(), tq.copy()
+    pos_all, rot_all = forward_kinematics_frame(net, ROOT, REFERENCE_OFFSETS)
+    edge[3], edge_rot[3] = pos_all[J["Head"]], rot_all[J["Head"]]
+    arm = np.linalg.norm(REFERENCE_OFFSETS[J["RightLowerArm"]]) + np.linalg.norm(REFERENCE_OFFSETS[J["RightHand"]])
+    direction = np.array([-0.4, 0.3, 0.8]) / np.linalg.norm([-0.4, 0.3, 0.8])
+    edge[5] = pos_all[J["RightUpperArm"]] + (arm + 0.01) * direction
+    turned = ReachStep(REFERENCE_OFFSETS).solve(net, ROOT, edge, edge_rot, np.ones(6))
+    assert np.degrees(quat.angle_between(turned[J["RightShoulder"]], net[J["RightShoulder"]])) > 1.0
+    for targets, rots in ((far, tq), (on_joints, tq), (edge, edge_rot)):
         for w in (np.ones(6), np.full(6, 0.4)):
-            want = ReachStep(REFERENCE_OFFSETS).solve(net, ROOT, targets, tq, w)
-            got = reach_session(net, targets, tq, w)
+            want = ReachStep(REFERENCE_OFFSETS).solve(net, ROOT, targets, rots, w)
+            got = reach_session(net, targets, rots, w)
             assert np.isfinite(got).all()
             mm_, deg = _error(got, want, ROOT, REFERENCE_OFFSETS)
             assert mm_ < 1e-3 and deg < 1e-3, (mm_, deg)
@@ -138,7 +148,8 @@ def test_out_of_reach_and_degenerate_targets_agree_with_numpy(reach_session):
     assert abs(np.linalg.norm(p[J["LeftHand"]] - p[J["LeftUpperArm"]]) - arm) < 1e-6  # straight, 1 nm short
 
 
-@pytest.mark.parametrize("settings", [{"legs": False}, {"twist_share": 0.0}, {"head_passes": 1}])
+@pytest.mark.parametrize("settings", [{"legs": False}, {"twist_share": 0.0}, {"head_passes": 1},
+                                      {"shoulder_turn_deg": 0.0}, {"shoulder_turn_deg": 35.0}])
 def test_other_settings_are_the_numpy_steps_too(settings):
     """The graph's settings (torch eager: the same module as exported)."""
     g = ReachGraph(**settings).eval()
@@ -254,6 +265,10 @@ def test_engines_without_the_reach_in_their_graph_keep_the_numpy_solve(reach_mod
     out, _ = reach_model
     eng = OnnxPoseEngine(out)
     eng.reach_settings = {**eng.reach_settings, "head_passes": 2}
+    d, _ = _replay(eng)
+    assert not d.reach_in_graph and d.reach_graph_ticks == 0
+    # a file exported before the shoulder turn (its settings without it): read, and solved in numpy
+    eng.reach_settings = {k: v for k, v in ReachStep(REFERENCE_OFFSETS).settings().items() if k != "shoulder_turn_deg"}
     d, _ = _replay(eng)
     assert not d.reach_in_graph and d.reach_graph_ticks == 0
 

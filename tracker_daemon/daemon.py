@@ -6,7 +6,9 @@ One tick (:meth:`Daemon.step`):
 2. apply the calibration (joint = device x offset) -> the six sparse joints;
 3. the tracking-loss policy (:mod:`tracker_daemon.tracking.state`);
 4. push them into the 64-frame ring buffer (:mod:`tracker_daemon.tracking.ring_buffer`);
-5. the pose engine: the window -> local rotations of the current frame;
+5. the pose engine: the window -> local rotations of the current frame; while the user still
+   stands in the calibration T-pose, that pose (:mod:`tracker_daemon.tracking.calibration_hold`);
+   then the reach step (:mod:`tracker_daemon.engines.reach`), in the engine's graph or in numpy;
 6. build the :class:`BodyFrame`: root (Hips) position from the pelvis sensor,
    world transforms by FK with the calibrated offsets, the head from the HMD;
 7. validate it (finite, unit quaternions, sane positions; a bad one is never
@@ -29,13 +31,14 @@ from calibration.apply import Calibration
 from tracker_daemon.backends.base import DeviceBackend, FrameSample
 from tracker_daemon.engines.base import PoseEngine
 from tracker_daemon.engines.reach import ReachStep
-from tracker_daemon.kinematics.fk import forward_kinematics_frame
-from tracker_daemon.kinematics.skeleton import JOINT_NAMES, SPARSE_JOINTS
+from tracker_daemon.kinematics.fk import forward_kinematics_frame, local_from_global
+from tracker_daemon.kinematics.skeleton import JOINT_NAMES, PARENTS, SPARSE_JOINTS
 from tracker_daemon.outputs.base import BodyFrame, Output, all_finite
 from tracker_daemon.outputs.bvh_recorder import BVHRecorder
 from tracker_daemon.pacer import Pacer, WindowsTimer
 from tracker_daemon.stats import TickStats
 from tracker_daemon.tracking import gate
+from tracker_daemon.tracking.calibration_hold import CalibrationHold
 from tracker_daemon.tracking.gate import GateLimits
 from tracker_daemon.tracking.ring_buffer import SparseRingBuffer
 from tracker_daemon.tracking.role_check import RoleCheck
@@ -123,6 +126,7 @@ class Daemon:
         lost_smoothing: float = 0.25,
         gate_limits: GateLimits | None = None,
         reach: bool = True,
+        calibration_hold: bool = True,
     ) -> None:
         self.backend = backend
         self.engine = engine
@@ -138,6 +142,9 @@ class Daemon:
         self.lost_smoothing = float(lost_smoothing)
         self.gate_limits = gate_limits
         self.use_reach = bool(reach)
+        # the calibration pose while the user stands in it: part of the product's chain, like the reach
+        # (reach off is the paper's chain: the network's pose throughout)
+        self.use_calibration_hold = bool(calibration_hold) and self.use_reach
         self.stats = TickStats(rate_hz=self.rate_hz)
         self.tick_end = 0.0  # time.perf_counter() at the end of the last tick
         self.stop_event = threading.Event()
@@ -165,6 +172,8 @@ class Daemon:
         )
         self.role_check = RoleCheck(rate_hz=self.rate_hz)
         self.reach = ReachStep(self.offsets) if self.use_reach else None
+        self.hold = CalibrationHold(tp[SPARSE_JOINTS], local_from_global(tq, PARENTS)) \
+            if self.use_calibration_hold else None
         # An engine whose graph solves the reach with these very settings is handed the weights
         # (one session.run a tick); any other runs the numpy solve after it.
         self.reach_in_graph = self.reach is not None and getattr(self.engine, "reach_settings", None) == \
@@ -190,18 +199,20 @@ class Daemon:
             self._reported_lost = lost
             for out in self.outputs:
                 out.set_state(tracking=not lost)
+        ok = np.fromiter((s == TrackingStatus.OK for s in self.tracking.states), bool, len(fed_p))
         if not self.role_check.done:
-            self.role_check.feed(fed_p, fed_q, all(s == TrackingStatus.OK for s in self.tracking.states))
+            self.role_check.feed(fed_p, fed_q, bool(ok.all()))
         self.ring.push(fed_p, fed_q)
         wp, wq = self.ring.window()
         weight = reached = None
         if self.reach is not None:  # the easing weights, per sensor, from who is tracking now
-            weight = self.reach.update(np.fromiter((s == TrackingStatus.OK for s in self.tracking.states), bool,
-                                                   len(fed_p)))
+            weight = self.reach.update(ok)
+        held = self.hold is not None and self.hold.update(fed_p, bool(ok.all())) > 0.0
         try:
             # the network and the reach (on the window's last frame: fed_p, fed_q) in one call, unless
-            # the tracking state will steady the network's pose first: then the reach is numpy's, after it
-            if self.reach_in_graph and not self.tracking.may_steady(self._last_local):
+            # the pose changes before the reach (the tracking state steadies it, or the calibration pose
+            # holds): then the reach is numpy's, after that
+            if self.reach_in_graph and not held and not self.tracking.may_steady(self._last_local):
                 local, reached = self.engine.infer_reach(wp, wq, weight)
             else:
                 local = self.engine.infer(wp, wq)
@@ -218,6 +229,8 @@ class Daemon:
         if local is not None:
             try:
                 steadied = self.tracking.steady(local, self._last_local)
+                if held:
+                    steadied = self.hold.apply(steadied)
                 if self.reach is None:
                     local = steadied
                 elif reached is not None and intact and (steadied is local or np.array_equal(steadied, local)) \

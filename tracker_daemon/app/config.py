@@ -74,6 +74,7 @@ class DaemonConfig:
     lost_policy: str = "follow"  # after hold_s: follow (ride with the body) | hold | freeze (whole avatar)
     reach: bool = True  # the reach step: hands, feet and head exactly on their devices (engines/reach.py)
     smoothing: float = DEFAULT_SMOOTHING  # the network's pose low-passed before the reach, 0 (off) to <1 (engines/smoothing.py)
+    calibration_hold: bool = True  # the calibration T-pose while the user still stands in it (tracking/calibration_hold.py)
     # The plausibility gate (tracker_daemon/tracking/gate.py): a device pose outside these is lost tracking.
     room_m: float = 30.0  # farther from the tracking-space origin
     max_device_speed_m_s: float = 20.0  # faster than this from its last believed pose
@@ -144,6 +145,7 @@ _SCALARS: dict[str, tuple[tuple[type, ...], bool, bool]] = {
     "lost_policy": ((str,), False, False),
     "reach": ((bool,), False, False),
     "smoothing": ((int, float), False, False),
+    "calibration_hold": ((bool,), False, False),
     "room_m": ((int, float), False, False),
     "max_device_speed_m_s": ((int, float), False, False),
     "body_reach_m": ((int, float), False, False),

@@ -58,6 +58,9 @@ def add_session_arguments(p: argparse.ArgumentParser, demo: bool = False) -> Non
     p.add_argument("--smoothing", type=float, metavar="S",
                    help="steady the network's body before the reach: 0 (off) to below 1 (default 0.5; "
                         "off with --reach off; models exported with it, engines/smoothing.py)")
+    p.add_argument("--calibration-hold", choices=("on", "off"), default=None,
+                   help="the calibration T-pose while you still stand in it, let go as you move (default on; "
+                        "off with --reach off)")
     p.add_argument("--quiet", action="store_true", default=None,
                    help="no live status line (the final statistics are still printed)")
     p.add_argument("--stats-json", metavar="FILE", help="write the final statistics as JSON")
@@ -86,6 +89,8 @@ def config_from_args(args: argparse.Namespace, **forced: Any) -> DaemonConfig:
             ov[k] = v
     if getattr(args, "reach", None) is not None:
         ov["reach"] = args.reach == "on"
+    if getattr(args, "calibration_hold", None) is not None:
+        ov["calibration_hold"] = args.calibration_hold == "on"
     if getattr(args, "log", None):
         ov["backend"] = "replay"
         ov["log"] = args.log

@@ -180,7 +180,7 @@ def build_daemon(cfg: DaemonConfig, calibration: Calibration, backend: DeviceBac
                resume_blend_frames=cfg.resume_blend_frames, lost_policy=cfg.lost_policy, paced=paced,
                gate_limits=GateLimits(room_m=cfg.room_m, max_speed_m_s=cfg.max_device_speed_m_s,
                                       body_reach_m=cfg.body_reach_m), reach=cfg.reach,
-               status=status, recorder=recorder, on_tick=on_tick)
+               calibration_hold=cfg.calibration_hold, status=status, recorder=recorder, on_tick=on_tick)
     if view is not None:
         view.attach(d)
     check_engine_answers(d, cfg)

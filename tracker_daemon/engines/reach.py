@@ -8,8 +8,8 @@ solves the last few centimetres analytically and touches nothing else:
 - **arms and legs**: a two-bone solve (law of cosines, ``analytic_ik.two_bone_ik``) that puts
   the wrist on the controller's joint, or the ankle where the foot tracker's joint (the toes)
   needs it, keeping the network's own swivel (its elbow or knee) as the pole; then the hand takes
-  the controller's rotation, and the foot the foot tracker's (the toes straight on it, as the
-  calibration measured the tracker's joint);
+  the controller's rotation, and the toes the foot tracker's (the calibration measured the tracker's
+  joint at the toes), the foot turned with them by the network's bend of the toes;
 - **forearm twist**: of the hand's twist about the forearm (pronation and supination), the forearm
   bone takes ``twist_share`` (half by default) and the wrist keeps the rest, so that a skinned
   forearm turns along its length instead of wrapping like a sweet at the wrist. Turning the forearm
@@ -17,13 +17,18 @@ solves the last few centimetres analytically and touches nothing else:
   on a split: dataset-1's solver leaves the forearm untwisted (all of it at the wrist, up to 48
   degrees), dataset-2's puts it in the forearm (the wrist steady at about 7 degrees); half is the
   spread of Unity's humanoid default (lower-arm twist 0.5);
+- **shoulders**: a controller just beyond the arm's reach (the network's clavicle a little low or
+  back, as it holds them in a T-pose) turns that clavicle about the shoulder joint, towards it, by
+  just enough for the arm to reach (a closed form: the law of cosines in the shoulder, arm and
+  target triangle), at most ``shoulder_turn_deg`` (20 by default); nothing changes while the target
+  is within the arm's reach;
 - **head**: a few damped passes of cyclic coordinate descent over spine, chest and neck aim the
   head at the headset's joint, then the head takes the headset's rotation. It runs first, so
   the arms are solved from where the shoulders end up.
 
 A limb whose device is not tracking (held, lost, fading back) is left to the network, and the
 step eases in and out over ``ease_frames`` frames when that changes, so it never adds a jump.
-Out-of-reach targets are approached with the limb straight.
+Targets out of reach (after the shoulder's turn) are approached with the limb straight.
 
 Two halves: :meth:`ReachStep.update` (the easing weights from the tracking flags: a few numpy
 calls, always here) and :meth:`ReachStep.solve` (the geometry). An engine whose tick graph
@@ -47,6 +52,13 @@ _DOWN = np.array([0.0, -1.0, 0.0])
 _FWD = np.array([0.0, 0.0, 1.0])
 SPINE = (J["Spine"], J["Chest"], J["Neck"])
 SPINE_SHARE = (0.25, 0.35, 0.5)  # of the remaining aim each takes, per pass (damped: no whip)
+# the shoulder turns until the arm reaches at this much of its length: a straight arm has no elbow to keep
+# the network's swivel with, and two_bone_ik solves it bent by a fraction of a millimetre
+SHOULDER_REACH = 0.9995
+SHOULDER_GAIN = 1.5  # the clavicle's turn per overshoot, at most, in radians per (metre / clavicle length)
+# (3 turned a shoulder 4.5 degrees a tick as a hand moved out of reach; 1 and 1.5 scored the same on the
+# tuning logs as 3, and 1.5 still puts a hand exactly on a controller a centimetre out)
+SHOULDER_PLANE = 1e-9  # sin of the angle under which clavicle and target are taken as one line (no turn)
 
 
 @dataclass
@@ -57,6 +69,7 @@ class Limb:
     end: int  # Hand / Foot (the solved wrist or ankle)
     toes: int | None  # legs: the toes (the sparse joint)
     fallback_pole: np.ndarray
+    shoulder: int | None = None  # arms: the clavicle joint (the upper arm's parent)
 
 
 def limbs() -> list[Limb]:
@@ -67,7 +80,7 @@ def limbs() -> list[Limb]:
             continue
         chain = LIMB_CHAINS[s.limb]  # shoulder/hip .. end effector
         if s.limb.endswith("arm"):
-            out.append(Limb(SENSOR_INDEX[s.role], chain[1], chain[2], chain[3], None, _DOWN))
+            out.append(Limb(SENSOR_INDEX[s.role], chain[1], chain[2], chain[3], None, _DOWN, chain[0]))
         else:
             out.append(Limb(SENSOR_INDEX[s.role], chain[0], chain[1], chain[2], chain[3], _FWD))
     return out
@@ -80,6 +93,7 @@ class ReachStep:
     legs: bool = True  # also the legs (False: arms and head only)
     head_passes: int = 3  # damped CCD passes over the spine (more: closer, and dearer)
     twist_share: float = 0.5  # of the hand's twist about the forearm, the forearm's part (0: all at the wrist)
+    shoulder_turn_deg: float = 20.0  # the most a clavicle turns for a controller out of the arm's reach (0: never)
     _limbs: list[Limb] = field(default_factory=limbs)
     # per sensor, how much of the correction is applied (1 from the start: there is no earlier frame to
     # jump from; it eases out and back in as its device stops and starts tracking)
@@ -87,7 +101,8 @@ class ReachStep:
 
     def settings(self) -> dict:
         """What the solve depends on besides the skeleton (an engine's graph must solve with the same)."""
-        return {"legs": bool(self.legs), "head_passes": int(self.head_passes), "twist_share": float(self.twist_share)}
+        return {"legs": bool(self.legs), "head_passes": int(self.head_passes), "twist_share": float(self.twist_share),
+                "shoulder_turn_deg": float(self.shoulder_turn_deg)}
 
     @property
     def weight(self) -> np.ndarray:
@@ -162,27 +177,68 @@ class ReachStep:
             end_rot = tq  # the hand takes the controller's rotation
             end_target = tp
         else:
-            # The foot keeps the network's orientation; the toes take the tracker's joint rotation on it,
-            # and the ankle goes where the toes then land on the tracker's joint.
-            end_rot = rot[limb.end]
+            # The toes take the foot tracker's joint rotation, and the foot turns with them, keeping the
+            # network's bend of the toes (so the ankle follows the tracker, not the network's guess of the
+            # foot: that guess's wobble moved the ankle target, and a nearly straight leg's knee with it);
+            # the ankle goes where the toes then land on the tracker's joint.
+            end_rot = quat.normalize(quat.mul(tq, quat.conj(local[limb.toes])))
             end_target = tp - quat.rotate(end_rot, o[limb.toes])
             local[limb.toes] = quat.normalize(quat.mul(quat.conj(end_rot), tq))
-        a = pos[limb.upper]
         l1, l2 = float(np.linalg.norm(o[limb.lower])), float(np.linalg.norm(o[limb.end]))
-        mid, u1, u2 = two_bone_ik(a, end_target, l1, l2, pos[limb.lower] - a, limb.fallback_pole)
-        old_u1 = pos[limb.lower] - a
-        old_u2 = pos[limb.end] - pos[limb.lower]
+        a, p_lower, p_end = pos[limb.upper], pos[limb.lower], pos[limb.end]
+        r_upper, r_lower = rot[limb.upper], rot[limb.lower]
+        parent = rot[PARENTS[limb.upper]]
+        if limb.shoulder is not None:
+            turn = shoulder_turn(pos[limb.shoulder], a, end_target, (l1 + l2) * SHOULDER_REACH,
+                                 np.radians(self.shoulder_turn_deg))
+            if turn is not None:  # the clavicle and the arm on it turned about the shoulder joint
+                s = pos[limb.shoulder]
+                a, p_lower, p_end = (s + quat.rotate(turn, p - s) for p in (a, p_lower, p_end))
+                r_upper, r_lower, parent = (quat.mul(turn, r) for r in (r_upper, r_lower, parent))
+                local[limb.shoulder] = quat.normalize(quat.mul(quat.conj(rot[PARENTS[limb.shoulder]]), parent))
+        mid, u1, u2 = two_bone_ik(a, end_target, l1, l2, p_lower - a, limb.fallback_pole)
+        old_u1 = p_lower - a
+        old_u2 = p_end - p_lower
         swing1 = quat.between(old_u1, u1)
-        g_upper = quat.normalize(quat.mul(swing1, rot[limb.upper]))
-        carried = quat.mul(swing1, rot[limb.lower])
+        g_upper = quat.normalize(quat.mul(swing1, r_upper))
+        carried = quat.mul(swing1, r_lower)
         swing2 = quat.between(quat.rotate(swing1, old_u2), u2)
         g_lower = quat.normalize(quat.mul(swing2, carried))
-        parent = rot[PARENTS[limb.upper]]
         local[limb.upper] = quat.normalize(quat.mul(quat.conj(parent), g_upper))
         local[limb.lower] = quat.normalize(quat.mul(quat.conj(g_upper), g_lower))
         local[limb.end] = quat.normalize(quat.mul(quat.conj(g_lower), end_rot))
         if limb.toes is None and self.twist_share > 0:
             _share_twist(local, limb.lower, limb.end, o[limb.end], self.twist_share)
+
+
+def shoulder_turn(shoulder: np.ndarray, upper: np.ndarray, target: np.ndarray, reach: float,
+                  most: float) -> np.ndarray | None:
+    """The world turn (4,) about the shoulder joint that brings the upper arm's joint to ``reach``
+    (metres) of ``target``, turning it towards the target, at most ``most`` radians; None when the
+    target is within reach already (or there is no direction to turn in).
+
+    In the triangle shoulder S, upper-arm joint A, target T (clavicle c = |A - S|, t = |T - S|) the
+    arm reaches once the angle at S between A and T is psi = arccos((t^2 + c^2 - reach^2) / (2 t c));
+    it is phi now, so the clavicle would turn phi - psi about the triangle's normal. That need grows
+    without bound where a turn gains little (the arm nearly along the clavicle), so the turn is also
+    held under a soft ramp of the overshoot o = |T - A| - reach: most * tanh(g o / (c most)), at most
+    g / c radians per metre of overshoot (``SHOULDER_GAIN`` 1.5: 1.6 degrees a millimetre on a 5.3 cm
+    clavicle), so a controller jittering at the edge of the reach does not shake the shoulder; a
+    centimetre out, across the clavicle, the hand is still exactly on it."""
+    u, v = upper - shoulder, target - shoulder
+    c, t = float(np.linalg.norm(u)), float(np.linalg.norm(v))
+    normal = np.cross(u, v)
+    n = float(np.linalg.norm(normal))
+    if most <= 0 or n <= SHOULDER_PLANE * c * t:
+        return None
+    phi = 2.0 * np.arctan(n / (c * t + float(np.dot(u, v))))  # the angle between u and v, robust near 0
+    x = (t * t + c * c - reach * reach) / (2.0 * t * c)
+    psi = float(np.arccos(np.clip(x, -1.0, 1.0)))
+    if phi <= psi:
+        return None
+    overshoot = float(np.linalg.norm(target - upper)) - reach
+    theta = min(phi - psi, most * float(np.tanh(SHOULDER_GAIN * overshoot / (c * most))))
+    return quat.from_axis_angle(normal / n, theta)
 
 
 # Near a half turn the twist's short way round flips side (+180 is -180): the share tapers to nothing
@@ -222,4 +278,5 @@ def _share_twist(local: np.ndarray, lower: int, end: int, bone: np.ndarray, shar
 JOINTS_OF_SENSOR: dict[int, np.ndarray] = {SENSOR_INDEX[Role.HEAD]: np.array([*SPINE, J["Head"]])}
 for _limb in limbs():
     JOINTS_OF_SENSOR[_limb.sensor] = np.array([_limb.upper, _limb.lower, _limb.end]
-                                               + ([_limb.toes] if _limb.toes is not None else []))
+                                               + ([_limb.toes] if _limb.toes is not None else [])
+                                               + ([_limb.shoulder] if _limb.shoulder is not None else []))
