@@ -39,8 +39,12 @@ def test_held_near_the_calibration_places_let_go_as_a_device_moves_and_never_tak
     assert np.all(np.diff(weights) <= 0.0)
     assert np.abs(np.diff(weights)).max() < 0.1  # a smoothstep over 6 cm: 2 mm steps move it by < 0.1
     quick = _hold()
+    assert quick.update(REST, True) == 1.0
     assert [round(quick.update(REST + [[0.0, 0.0, 0.3]], True), 6) for _ in range(3)] == [0.933333, 0.866667, 0.8]
     # (a 30 cm first move: let go over let_go_frames ticks, 15 by default, not at once)
+    elsewhere = _hold()  # `run` with a saved calibration, the user already away from its places: no hold at all
+    net = quat.identity((N_JOINTS,))
+    assert elsewhere.update(REST + [[0.5, 0.0, 0.0]], True) == 0.0 and elsewhere.apply(net) is net
     assert h.update(REST, True) == 0.0  # back in the T-pose: the network's pose, no snap back
 
 

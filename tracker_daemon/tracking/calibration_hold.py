@@ -13,7 +13,8 @@ calibration saw it, the torso is the calibration's own, and it is let go, for go
   over a quarter of a second, not in the two or three ticks a quick first move takes), and it only
   ever falls (a user walking back into the T-pose gets the network's pose, not a snap to the hold);
 - a device that is not tracking ends the hold too (the pose is then the network's and the tracking
-  state's business);
+  state's business); so does a first tick away from the calibration's places (`run` with a saved
+  calibration, the user already elsewhere: no hold at all);
 - the weight slerps the torso's rotations (``HELD``: spine, chest, neck, clavicles) towards the rest
   ones, before the reach step. The limbs stay the network's: the reach solves them onto their devices
   from the network's elbows and knees (a straight rest limb would give it no swivel to keep, and a
@@ -42,6 +43,7 @@ class CalibrationHold:
     far_m: float = 0.08  # any device this far: the network's pose
     let_go_frames: int = 15  # the weight falls from 1 to 0 over at least this many ticks
     _weight: float = field(default=1.0, init=False)
+    _started: bool = field(default=False, init=False)
 
     def __post_init__(self) -> None:
         self.rest_positions = np.asarray(self.rest_positions, dtype=float)
@@ -66,7 +68,11 @@ class CalibrationHold:
         away = float(np.sqrt(np.max(np.sum((np.asarray(positions, float) - self.rest_positions) ** 2, axis=-1))))
         u = min(max((away - self.near_m) / (self.far_m - self.near_m), 0.0), 1.0)
         target = 1.0 - u * u * (3.0 - 2.0 * u)
-        self._weight = max(min(self._weight, target), self._weight - 1.0 / self.let_go_frames, 0.0)
+        if not self._started:  # the first tick: nothing was shown yet, so no let-go to spread (a saved
+            self._started = True  # calibration loaded by `run` while the user stands elsewhere: none)
+            self._weight = target
+        else:
+            self._weight = max(min(self._weight, target), self._weight - 1.0 / self.let_go_frames, 0.0)
         return self._weight
 
     def apply(self, local: np.ndarray) -> np.ndarray:
