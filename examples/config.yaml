@@ -47,8 +47,8 @@ reach: true
 smoothing: 0.5
 
 # Right after calibration, while every device is still where the calibration saw it (within 2 cm), the
-# body is the calibration's own T-pose; it is let go for good as you move (2-8 cm) or a device stops
-# tracking. Off with reach: false (the paper's chain).
+# torso (spine, chest, neck, clavicles) is the calibration's own T-pose; it is let go for good as you move
+# (2-8 cm) or a device stops tracking. Off with reach: false (the paper's chain).
 calibration_hold: true
 
 # The plausibility gate: a device pose is believed only if its rotation is a rotation and it is

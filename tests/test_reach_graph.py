@@ -157,6 +157,15 @@ def test_other_settings_are_the_numpy_steps_too(settings):
         net = _pose(seed)
         tp, tq = _targets(net, 0.1, seed + 10)
         w = np.array([1.0, 1.0, 0.7, 1.0, 0.3, 1.0])
+        if seed >= 2:  # controllers out of the arms' reach, so that the shoulder turn's settings count too
+            pos, rot = forward_kinematics_frame(net, ROOT, REFERENCE_OFFSETS)
+            tp[3], tq[3] = pos[J["Head"]], rot[J["Head"]]  # (the spine where the network has it)
+            arm = np.linalg.norm(REFERENCE_OFFSETS[J["RightLowerArm"]]) + np.linalg.norm(REFERENCE_OFFSETS[J["RightHand"]])
+            tp[5] = pos[J["RightUpperArm"]] + (arm + 0.01) * np.array([-0.4, 0.3, 0.8]) / np.linalg.norm([-0.4, 0.3, 0.8])
+            tp[4] = tp[4] + np.array([0.6, 0.0, 0.0])
+            turned = ReachStep(REFERENCE_OFFSETS, **settings).solve(net, ROOT, tp, tq, np.ones(6))
+            moved = np.degrees(quat.angle_between(turned[J["LeftShoulder"]], net[J["LeftShoulder"]]))
+            assert (moved > 1.0) == (settings.get("shoulder_turn_deg", 20.0) > 0), moved
         want = ReachStep(REFERENCE_OFFSETS, **settings).solve(net, ROOT, tp, tq, w)
         with torch.no_grad():
             got = g(*(torch.as_tensor(a) for a in (net, tp, tq, REFERENCE_OFFSETS, w))).numpy()
