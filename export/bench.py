@@ -248,7 +248,7 @@ def run_bench(checkpoint, realtime_path: str | Path, static_path: str | Path, *,
     net_path = export_network(loaded, Path(work.name) / "network.onnx", phases=K, dynamic_batch=False)
     net = session(net_path)
     net_feed = {k: v for k, v in base_feed.items()
-                if k not in (mm.IN_OFFSETS, mm.IN_REACH_WEIGHT, mm.IN_SMOOTH_PREV, mm.IN_SMOOTH_ALPHA)}
+                if k not in (mm.IN_OFFSETS, mm.IN_REACH_WEIGHT, mm.IN_SMOOTH_PREV, mm.IN_SMOOTH_ALPHA, mm.IN_SIGN_REF)}
     net_feed[mm.IN_OFFSETS] = np.repeat(base_feed[mm.IN_OFFSETS], K, axis=0)
 
     def network(i):
@@ -281,6 +281,7 @@ def run_bench(checkpoint, realtime_path: str | Path, static_path: str | Path, *,
     # parity on the bench inputs, while we have everything at hand: each phase's estimate of the tick
     # graph (its own preparation of the windows) and of the network alone vs torch eager
     errs = []
+    engine.set_skeleton(offsets)  # no sign anchor held from the ticks above: each window canonical, as q's
     for i in range(len(q)):
         want = variants["torch_eager"](i).numpy()
         got = engine.outputs(sp[i], sr[i])[mm.OUT_PHASE_DQ]

@@ -41,9 +41,10 @@ def weights_digest(state_dicts) -> str:
 
 def metadata_for(loaded, graph: str, *, batch: str = "1", static_graph: str = "", static_outputs=(),
                  opset: int = 0, producer: str = "", phases: int = 1, reach: dict | None = None,
-                 smoothing: dict | None = None) -> ModelMetadata:
+                 smoothing: dict | None = None, sign_band: float = 0.0) -> ModelMetadata:
     """The metadata of one exported graph of a :class:`model.checkpoint.Loaded`; ``reach`` and
-    ``smoothing``: the reach step's and the pose smoothing's settings when the tick graph carries them."""
+    ``smoothing``: the reach step's and the pose smoothing's settings when the tick graph carries them;
+    ``sign_band``: its sign anchor's band (0: none)."""
     norm = {k: np.asarray(v) for k, v in loaded.norm.as_dict().items()}
     digest = weights_digest([loaded.generator.state_dict(), loaded.ik.state_dict(), norm])
     return ModelMetadata(
@@ -66,6 +67,7 @@ def metadata_for(loaded, graph: str, *, batch: str = "1", static_graph: str = ""
         phases=int(phases),
         reach=dict(reach or {}),
         smoothing=dict(smoothing or {}),
+        sign_band=float(sign_band),
         config=loaded.config.to_dict(),
     )
 

@@ -153,9 +153,13 @@ def export_model(checkpoint: str | Path | Loaded, out_dir: str | Path, *, dynami
         prev = torch.zeros(N_JOINTS, 4)
         prev[:, 0] = 1.0
         inputs, names = (*inputs, prev, torch.full((1,), 0.5)), names + [mm.IN_SMOOTH_PREV, mm.IN_SMOOTH_ALPHA]
+    ref = torch.zeros(6, 4, dtype=torch.float64)  # the sign anchor of the tick before: none (the identity)
+    ref[:, 0] = 1.0
+    inputs, names, outputs = (*inputs, ref), names + [mm.IN_SIGN_REF], (*outputs, mm.OUT_SIGN_ANCHOR)
     rt_proto = _to_onnx(tick, (*inputs, *feats), names + s_names, list(outputs), opset)
     rt_meta = metadata_for(loaded, GRAPH_REALTIME, static_graph=static_name, static_outputs=s_names, opset=opset,
-                           producer=producer, phases=K, reach=settings, smoothing=smooth_settings)
+                           producer=producer, phases=K, reach=settings, smoothing=smooth_settings,
+                           sign_band=tick.front.sign_band)
     rt_path = finalize(rt_proto, rt_meta, out_dir / realtime_name, ort_optimize)
     res = ExportResult(rt_path, static_path, opset=opset, files=[static_path, rt_path])
     if dynamic_batch:

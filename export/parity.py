@@ -89,7 +89,7 @@ def verify_parity(loaded: Loaded, realtime: Path, static: Path, batch: Path | No
     err = err_phase = err_in = 0.0
     for i in range(len(pos)):
         feed = {mm.IN_WINDOW_POS: pos[i], mm.IN_WINDOW_ROT: rot[i], mm.IN_OFFSETS: offs[None],
-                **dict(zip(names, feats))}
+                **dict(zip(names, feats)), **no_sign_anchor(s)}
         if reach:
             feed[mm.IN_REACH_WEIGHT] = np.zeros(6)
         if smoothing:
@@ -124,6 +124,16 @@ def verify_parity(loaded: Loaded, realtime: Path, static: Path, batch: Path | No
     return out
 
 
+def no_sign_anchor(session) -> dict[str, np.ndarray]:
+    """The feed's sign anchor when the graph holds one (format 5): none, the identity (each window as
+    ``shift_ensemble.phase_inputs`` without a ``sign_ref`` prepares it)."""
+    if mm.IN_SIGN_REF not in {i.name for i in session.get_inputs()}:
+        return {}
+    ref = np.zeros((6, 4))
+    ref[:, 0] = 1.0
+    return {mm.IN_SIGN_REF: ref}
+
+
 def _smoothing_off() -> dict[str, np.ndarray]:
     prev = np.zeros((N_JOINTS, 4), dtype=np.float32)
     prev[:, 0] = 1.0
@@ -137,6 +147,7 @@ def smoothing_parity(session, pos: np.ndarray, rot: np.ndarray, offsets: np.ndar
     worst, prev = 0.0, None
     for i in range(len(pos)):
         feed = {mm.IN_WINDOW_POS: pos[i], mm.IN_WINDOW_ROT: rot[i], mm.IN_OFFSETS: np.asarray(offsets, np.float32)[None],
+                **no_sign_anchor(session),
                 mm.IN_REACH_WEIGHT: np.zeros(6), **dict(zip(names, feats)), **_smoothing_off()}
         raw = session.run([mm.OUT_NETWORK_LOCAL], feed)[0]
         other = dict(feed)
@@ -169,6 +180,7 @@ def reach_parity(session, pos: np.ndarray, rot: np.ndarray, offsets: np.ndarray,
     smoothing = mm.IN_SMOOTH_PREV in {x.name for x in session.get_inputs()}
     for i in range(len(pos)):
         feed = {mm.IN_WINDOW_POS: pos[i], mm.IN_WINDOW_ROT: rot[i], mm.IN_OFFSETS: np.asarray(offsets, np.float32)[None],
+                **no_sign_anchor(session),
                 **dict(zip(names, feats))}
         if smoothing:
             feed.update(_smoothing_off())

@@ -32,6 +32,7 @@ import torch.nn as nn
 from export.tick_graph import product_matrices
 from tracker_daemon.engines.reach import (
     JOINTS_OF_SENSOR,
+    POLE_MIX,
     SHOULDER_GAIN,
     SHOULDER_PLANE,
     SHOULDER_REACH,
@@ -106,10 +107,11 @@ class ReachGraph(nn.Module):
     target_rot, weight)``."""
 
     def __init__(self, legs: bool = True, head_passes: int = 3, twist_share: float = 0.5,
-                 shoulder_turn_deg: float = 20.0) -> None:
+                 shoulder_turn_deg: float = 20.0, pole_mix: float = POLE_MIX) -> None:
         super().__init__()
         self.legs, self.head_passes, self.twist_share = bool(legs), int(head_passes), float(twist_share)
         self.shoulder_most = float(np.radians(shoulder_turn_deg))
+        self.pole_mix = float(pole_mix)
         mats = product_matrices()
         for k, v in mats.items():
             self.register_buffer(k, _f64(v))
@@ -143,8 +145,17 @@ class ReachGraph(nn.Module):
         row_of = {j: N_JOINTS + 1 + r for r, j in enumerate(spine_rows)}
         steps = np.array(paths).T  # (depth, limbs)
         self.register_buffer("path_rot", _long([row_of.get(j, j) for j in steps.reshape(-1)]))
-        self.register_buffer("path_off", _long(steps.reshape(-1)))
-        self.register_buffer("tri", _f64(np.tril(np.ones((depth, depth)))))
+        # the offsets' table: the skeleton's, a zero row (_NONE), and with pole_mix the arms' share of the IK
+        # baseline's elbow direction (legs: zero), an extra step of the FK's turned by the chest: its row of Q
+        # is the pole plus that (``tri``'s last row: the lower joint's step, p_lower - a, and itself)
+        mix = [self.pole_mix * limb.ik_pole for limb in order]  # (turned by G[-5]: the chest, a leg's the hips)
+        self.register_buffer("extra_off", _f64([np.zeros(3), *mix] if self.pole_mix > 0 else [np.zeros(3)]))
+        extra_steps = [N_JOINTS + 1 + i for i in range(len(order))] if self.pole_mix > 0 else []
+        self.register_buffer("path_off", _long([*steps.reshape(-1), *extra_steps]))
+        tri = np.tril(np.ones((depth, depth)))
+        if self.pole_mix > 0:
+            tri = np.block([[tri, np.zeros((depth, 1))], [np.eye(depth)[depth - 2], np.ones(1)]])
+        self.register_buffer("tri", _f64(tri))
         self.register_buffer("toes_idx", _long([_NONE if limb.toes is None else limb.toes for limb in order]))
         shoulders = [limb.shoulder for limb in order[: self.n_arms]]
         if any(path[-4] != sh for path, sh in zip(paths, shoulders)):
@@ -290,38 +301,46 @@ class ReachGraph(nn.Module):
         r0 = net[0:1]
         n = len(self.limb_sensor)
         L = torch.index_select(torch.cat([net, self.identity, spine], dim=0), 0, self.path_rot).reshape(self.depth, n, 4)
-        ext_o = torch.cat([o, torch.zeros(1, 3, dtype=o.dtype)], dim=0)
+        ext_o = torch.cat([o, self.extra_off], dim=0)
         O = torch.index_select(ext_o, 0, self.path_off)
         G = [self.mul(r0, L[0])]
         for k in range(1, self.depth):
             G.append(self.mul(G[-1], L[k]))
-        steps = self.rotate(torch.cat([r0.expand(n, 4), *G[:-1]], dim=0), O).reshape(self.depth, n * 3)
-        P = (root.reshape(1, 3) + torch.matmul(self.tri, steps).reshape(self.depth, n, 3))
+        mixing = self.pole_mix > 0  # one more step: the IK baseline's elbow direction, turned by the chest
+        rows = self.depth + mixing
+        turns = [r0.expand(n, 4), *G[:-1]] + ([G[-5]] if mixing else [])
+        steps = self.rotate(torch.cat(turns, dim=0), O).reshape(rows, n * 3)
+        Q = torch.matmul(self.tri, steps).reshape(rows, n, 3)  # from the root
+        P = root.reshape(1, 3) + Q
         g0, g1, g2, g3 = G[-4:]  # the upper's parent, upper, lower, end
-        a, p_lower, p_end = P[-3], P[-2], P[-1]
+        a, p_lower, p_end = P[self.depth - 3], P[self.depth - 2], P[self.depth - 1]
         t_pos, t_rot = tp[self.limb_sensor], tq[self.limb_sensor]
         # the hand takes the controller's rotation; the foot the foot tracker's, less the network's bend of the toes
         toes_net = torch.index_select(torch.cat([net, self.identity], dim=0), 0, self.toes_idx)
         end_rot = torch.where(self.is_leg, self.normalize(self.mul(t_rot, toes_net, sb="sb_conj")), t_rot)
         target = t_pos - self.rotate(end_rot, torch.index_select(ext_o, 0, self.toes_idx))  # (arms: no offset)
-        l1 = torch.linalg.vector_norm(O[-2 * n : -n], dim=-1, keepdim=True)
-        l2 = torch.linalg.vector_norm(O[-n:], dim=-1, keepdim=True)
+        bones = O[(self.depth - 2) * n : self.depth * n]  # the lower and end joints' offsets
+        l1 = torch.linalg.vector_norm(bones[:n], dim=-1, keepdim=True)
+        l2 = torch.linalg.vector_norm(bones[n:], dim=-1, keepdim=True)
         na = self.n_arms
         shoulder = torch.index_select(raw, 0, self.shoulder_idx)  # (no turn: as the network gave it)
         pole = p_lower - a
+        bend = Q[-1] if mixing else pole  # the two-bone solve's pole (reach.ReachStep.pole_mix): pole + the mix
         if self.shoulder_most > 0:
             # the clavicle's world turn (identity for the legs: their "shoulder" row is the root), folded into
             # the first swing: the upper arm's joint and the elbow's direction are turned, the rest follows
             # from swing1 * turn
-            s = P[-4]
+            s = P[self.depth - 4]
             turn, on = self._shoulder_turn(s, a, target, (l1 + l2) * SHOULDER_REACH)
-            turned, pole = torch.split(self.rotate(torch.cat([turn, turn], dim=0), torch.cat([a - s, pole], dim=0)),
-                                       [n, n], dim=0)
+            moved = [a - s, pole] + ([bend] if mixing else [])
+            turned, pole, *rest = torch.split(self.rotate(torch.cat([turn] * len(moved), dim=0),
+                                                          torch.cat(moved, dim=0)), [n] * len(moved), dim=0)
+            bend = rest[0] if mixing else pole
             a = s + turned
             g0 = self.mul(turn, g0)
             # (a product of unit quaternions: unit to 1e-16, as the numpy step's normalised one)
             shoulder = torch.where(on[:na], self.mul(G[-5], g0, sa="sa_conj")[:na], shoulder)
-        u1, u2 = self._two_bone(a, target, l1, l2, pole)
+        u1, u2 = self._two_bone(a, target, l1, l2, bend)
         swing1 = self.between(pole, u1)
         if self.shoulder_most > 0:
             swing1 = self.mul(swing1, turn)
@@ -333,7 +352,7 @@ class ReachGraph(nn.Module):
         end = self.mul(g_lower, end_rot, sa="sa_conj")
         toes = self.mul(end_rot[na:], t_rot[na:], sa="sa_conj")
         if self.twist_share > 0:
-            arm_lower, arm_end = self._share_twist(lower[:na], self.normalize(end[:na]), O[-n:][:na])
+            arm_lower, arm_end = self._share_twist(lower[:na], self.normalize(end[:na]), bones[n : n + na])
             lower = torch.cat([arm_lower, lower[na:]], dim=0)
             end = torch.cat([arm_end, end[na:]], dim=0)
         # (numpy normalises each product on the way; products of unit quaternions stay unit to 1e-16)

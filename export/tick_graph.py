@@ -7,8 +7,9 @@ one ``session.run`` per tick and nothing else of note:
 * front (:class:`PhaseFront`, float64 like the numpy it replaces): the window of world
   transforms (W, 6, 3/4) -> the K shift-ensemble phase windows (the last K-1 frames
   extrapolated at constant velocity, ``tracker_daemon/engines/shift_ensemble.py``) ->
-  root-space dual quaternions of every frame, each window with its own sign convention
-  (``dualquat.canonical_sign``), and the displacement (``dualquat.sparse_from_world``);
+  root-space dual quaternions of every frame, with one sign convention anchored at the current
+  frame and held from the tick before (``shift_ensemble.anchored_sign``: input ``sign_ref``,
+  output ``sign_anchor``), and the displacement (``dualquat.sparse_from_world``);
 * the network and the learned IK on the K windows (float32);
 * back (:class:`BlendBack`): the K estimates blended as dual quaternions
   (``shift_ensemble.blend``) and turned into local rotations
@@ -20,9 +21,9 @@ one ``session.run`` per tick and nothing else of note:
   ``tracker_daemon/engines/reach.py``): the hands, feet and head on the window's last frame's
   sensor joints, with the per-sensor weights the daemon eases (input ``reach_weight``).
 
-Constant gathers and 0/1 matrices stand for the numpy indexing: the window sign
-convention's backward product of flips is a count of flips (a MatMul with a constant
-band matrix) and its parity. ``phases`` 1 is the paper's plain inference: no
+Constant gathers and 0/1 matrices stand for the numpy indexing: the sign convention's
+product of flips to the anchor is a count of flips (a MatMul with a constant band matrix)
+and its parity. ``phases`` 1 is the paper's plain inference: no
 extrapolated frames, no blend.
 """
 from __future__ import annotations
@@ -33,6 +34,7 @@ import torch.nn as nn
 
 from export.graphs import RealtimeGraph
 from model.kinematics import quat as tquat
+from tracker_daemon.engines.shift_ensemble import SIGN_BAND
 from tracker_daemon.kinematics.skeleton import PARENTS
 
 
@@ -66,21 +68,22 @@ class _Products(nn.Module):
         return torch.matmul(torch.matmul(a, getattr(self, sa)) * torch.matmul(b, getattr(self, sb)), self.hamilton)
 
 
-def sign_matrices(window: int, phases: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Constants of the window sign convention over the F = W + K - 1 frames of one tick:
-    ``flips`` (K*W, F-1) counts, for frame i of window k, the neighbour flips between it and
-    the window's last frame (k+i .. k+W-2); ``last`` (K*W, F) picks the window's last frame;
-    ``frames`` (K, W) the frame index of each window's frames."""
+def sign_matrices(window: int, phases: int) -> tuple[np.ndarray, np.ndarray]:
+    """Constants of the sign convention over the F = W + K - 1 frames of one tick (one anchor, the
+    current frame W-1, for every window: ``shift_ensemble.anchored_sign``): ``flips`` (F, F-1)
+    counts, for each frame, the neighbour flips between it and the anchor; ``frames`` (K, W) the
+    frame index of each window's frames."""
     W, K = window, phases
     Fn = W + K - 1
-    flips = np.zeros((K * W, Fn - 1))
-    last = np.zeros((K * W, Fn))
-    for k in range(K):
-        for i in range(W):
-            flips[k * W + i, k + i : k + W - 1] = 1.0
-            last[k * W + i, k + W - 1] = 1.0
+    a = W - 1
+    flips = np.zeros((Fn, Fn - 1))
+    for i in range(Fn):
+        if i < a:
+            flips[i, i:a] = 1.0
+        elif i > a:
+            flips[i, a:i] = 1.0
     frames = np.arange(K)[:, None] + np.arange(W)[None, :]
-    return flips, last, frames
+    return flips, frames
 
 
 def extrapolation_matrix(window: int, phases: int) -> np.ndarray:
@@ -110,15 +113,15 @@ class PhaseFront(nn.Module):
     """World window (W, 6, 3), (W, 6, 4) float64 -> q_sparse (K, W, 6, 8) and displacement
     (K, W, 3), float64: ``shift_ensemble.phase_inputs`` as a graph."""
 
-    def __init__(self, window: int, phases: int, n_sparse: int = 6) -> None:
+    def __init__(self, window: int, phases: int, n_sparse: int = 6, sign_band: float = SIGN_BAND) -> None:
         super().__init__()
         W, K, S = int(window), int(phases), int(n_sparse)
         self.window, self.phases, self.n_sparse = W, K, S
+        self.sign_band = float(sign_band)
         self.q = _Products(torch.float64)
-        flips, last, frames = sign_matrices(W, K)
+        flips, frames = sign_matrices(W, K)
         self.register_buffer("flips", _f64(flips))
-        self.register_buffer("last", _f64(last))
-        self.register_buffer("frames", torch.as_tensor(frames.reshape(-1), dtype=torch.long))
+        self.register_buffer("frames", torch.as_tensor(frames, dtype=torch.long))  # (K, W)
         ext = extrapolation_matrix(W, K)
         self.register_buffer("extend_pos", _f64(ext))
         # positions relative to the root joint, per frame: (S*3, S*3)
@@ -140,26 +143,24 @@ class PhaseFront(nn.Module):
         bias[0] = 1.0
         self.register_buffer("inv_root", _f64(inv))
         self.register_buffer("inv_bias", _f64(bias))
-        spread = np.zeros((S, 8 * S))
-        for j in range(S):
-            spread[j, 8 * j : 8 * j + 8] = 1.0
-        self.register_buffer("spread", _f64(spread))
 
     def extend(self, rot: torch.Tensor) -> torch.Tensor:
         """The window's rotations and the K-1 extrapolated ones (``shift_ensemble.extrapolate``)."""
         if self.phases == 1:
             return rot
-        q1 = rot[self.window - 1]
-        turn = self.q.mul(q1, rot[self.window - 2], sb="sb_conj")  # world-frame turn per frame
+        W = self.window
+        q1 = rot[W - 1 : W]  # (1, S, 4): the frames stay a dimension (a concat, not a stack)
+        turn = self.q.mul(q1, rot[W - 2 : W - 1], sb="sb_conj")  # world-frame turn per frame
         qs, q = [], q1
         for _ in range(self.phases - 1):
             q = self.q.mul(turn, q)
             qs.append(q)
-        ext = torch.stack(qs, dim=0)
-        ext = ext / torch.clamp_min(torch.linalg.vector_norm(ext, dim=-1, keepdim=True), 1e-12)
-        return torch.cat([rot, ext], dim=0)
+        # unit in, unit out: no normalisation (numpy's, after the products, moves a unit window's by 1e-16)
+        return torch.cat([rot] + qs, dim=0)
 
-    def forward(self, pos: torch.Tensor, rot: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, pos: torch.Tensor, rot: torch.Tensor, ref: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``ref`` (S, 4): the last tick's anchor (the identity: none); -> q_sparse, displacement and
+        this tick's anchor (S, 4), ``q_sparse[0, -1, :, :4]``."""
         K, W, S = self.phases, self.window, self.n_sparse
         Fn = W + K - 1
         flat_p = pos.reshape(W, 3 * S)
@@ -174,17 +175,21 @@ class PhaseFront(nn.Module):
         real = torch.matmul(left * right, self.q.hamilton)
         moved = torch.matmul(left * torch.matmul(rel_p, self.q.sb_pure), self.q.hamilton)
         dual = torch.matmul(torch.matmul(moved, self.q.sa) * right, 0.5 * self.q.hamilton)
-        dq = torch.cat([real, dual], dim=-1).reshape(Fn, 8 * S)
-        # dualquat.canonical_sign per window: its last frame w >= 0, earlier frames follow by
-        # continuity; the backward product of flips is (-1) ** (number of flips).
+        dq = torch.cat([real, dual], dim=-1).reshape(Fn, S, 8)
+        # shift_ensemble.anchored_sign: the current frame's sign agrees with the last tick's anchor unless
+        # that puts w more than the band below 0; every other frame by continuity with it. A sign is
+        # (-1) ** (number of flips): the flips to the anchor are a count (a MatMul with a band matrix).
         r = real.reshape(Fn, S, 4)
+        at = r[W - 1]
+        w = at[:, 0]
+        # the raw frame flips where w is below -band (it agrees with ref) or below +band (it does not)
+        flip = (w < torch.sign(torch.sum(at * ref, dim=-1)) * -self.sign_band).to(torch.float64)  # (S,)
         neg_step = (torch.sum(r[:-1] * r[1:], dim=-1) < 0).to(torch.float64)  # (F-1, S)
-        neg_last = (r[..., 0] < 0).to(torch.float64)  # (F, S)
-        count = torch.matmul(self.flips, neg_step) + torch.matmul(self.last, neg_last)  # (K*W, S)
-        sign = torch.matmul(torch.cos(np.pi * count), self.spread)  # exact +-1 at integers
-        qs = torch.index_select(dq, 0, self.frames) * sign
+        count = torch.matmul(self.flips, neg_step) + flip  # (F, S)
+        signed = dq * torch.cos(np.pi * count)[..., None]  # exact +-1 at integers
+        qs = signed[self.frames]  # (K, W, S, 8)
         d = torch.matmul(self.disp, torch.matmul(flat_p, self.root_pos))  # (K*W, 3)
-        return qs.reshape(K, W, S, 8), d.reshape(K, W, 3)
+        return qs, d.reshape(K, W, 3), signed[W - 1, :, :4]
 
 
 class BlendBack(nn.Module):
@@ -247,7 +252,11 @@ class TickGraph(nn.Module):
     frame (what the daemon fed: window_pos[-1], window_rot[-1], the root at window_pos[-1, 0]).
     With ``smooth`` (a :class:`SmoothGraph`, only beside the reach): two more inputs after the
     weights, smooth_prev (J, 4) and smooth_alpha_min (1,) float32; the network's rotations are
-    filtered before the reach, and network_local_rotations is the filtered pose."""
+    filtered before the reach, and network_local_rotations is the filtered pose.
+
+    Last of its own inputs, always: sign_ref (6, 4) float64, the anchor of the window's sign convention
+    from the tick before (the identity at the first: ``shift_ensemble.anchored_sign``); and last of
+    the outputs, sign_anchor (6, 4) float64, this tick's, for the next."""
 
     def __init__(self, network: RealtimeGraph, reach: nn.Module | None = None,
                  smooth: SmoothGraph | None = None) -> None:
@@ -263,16 +272,16 @@ class TickGraph(nn.Module):
 
     def forward(self, window_pos: torch.Tensor, window_rot: torch.Tensor, offsets: torch.Tensor,
                 *rest: torch.Tensor):
-        own = (self.reach is not None) + 2 * (self.smooth is not None)
+        own = (self.reach is not None) + 2 * (self.smooth is not None) + 1
         extra, static = rest[:own], rest[own:]
-        q, d = self.front(window_pos, window_rot)
+        q, d, anchor = self.front(window_pos, window_rot, extra[-1])
         q, d = q.to(torch.float32), d.to(torch.float32)
         offs = offsets.expand(self.phases, -1, -1)
         est, gen = self.network(q, d, offs, *static)
         dq, local = self.back(est)
         if self.reach is None:
-            return local, dq, est, gen, q, d
+            return local, dq, est, gen, q, d, anchor
         if self.smooth is not None:
             local = self.smooth(local, extra[1], extra[2])
         reached = self.reach(local, window_pos[-1], window_rot[-1], offsets[0], extra[0]).to(torch.float32)
-        return reached, dq, est, gen, q, d, local
+        return reached, dq, est, gen, q, d, local, anchor

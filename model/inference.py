@@ -20,9 +20,14 @@ import torch
 
 from model.checkpoint import load_checkpoint
 from model.kinematics import quat as tquat
-from tracker_daemon.engines.shift_ensemble import blend_rotations, phase_windows
+from tracker_daemon.engines.shift_ensemble import (
+    anchor_signs,
+    blend_rotations,
+    phase_windows,
+)
 from tracker_daemon.kinematics.dualquat import (
     local_from_root_space_rot,
+    root_space_from_world,
     sparse_from_world,
 )
 from tracker_daemon.kinematics.skeleton import PARENTS, SPARSE_JOINTS
@@ -34,6 +39,17 @@ def window_indices(n_frames: int, window: int, future: int = 0) -> np.ndarray:
     ends = np.arange(n_frames) + future
     idx = ends[:, None] - (window - 1) + np.arange(window)[None, :]
     return np.clip(idx, 0, n_frames - 1)
+
+
+def held_anchors(sparse_pos: np.ndarray, sparse_rot: np.ndarray) -> np.ndarray:
+    """(T, 6, 4): frame by frame, the sign anchor the daemon's tick graph holds (``shift_ensemble.
+    anchor_signs`` from the frame before's, the first canonical), on the frames' root-space rotations."""
+    real = root_space_from_world(np.asarray(sparse_pos, float), np.asarray(sparse_rot, float))[..., :4]
+    out = np.empty_like(real)
+    ref = None
+    for t in range(len(real)):
+        ref = out[t] = real[t] * anchor_signs(real[t], ref)[:, None]
+    return out
 
 
 class Reconstructor:
@@ -69,12 +85,17 @@ class Reconstructor:
     @torch.no_grad()
     def infer_windows(
         self, sparse_pos: np.ndarray, sparse_rot: np.ndarray, offsets: np.ndarray, frame: int = -1,
-        biases: list[torch.Tensor] | None = None,
+        biases: list[torch.Tensor] | None = None, anchors: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Windows (N, W, 6, 3/4) -> for window frame ``frame``: root-space rotations (N, J, 4)
         after the learned IK and from the generator alone (joint 0 = the root sensor's world
-        rotation in both), and the generator's raw DQs (N, J, 8)."""
+        rotation in both), and the generator's raw DQs (N, J, 8). ``anchors`` (N, 6, 4): the
+        signs the daemon holds (``shift_ensemble.anchored_sign``), frame ``frame`` of each window
+        taking that sign; None: each window canonical at its last frame (the training's)."""
         q_sparse, d = sparse_from_world(sparse_pos, sparse_rot)
+        if anchors is not None:
+            at = np.sum(q_sparse[:, frame, :, :4] * anchors, axis=-1)  # (N, 6)
+            q_sparse = q_sparse * np.where(at < 0.0, -1.0, 1.0)[:, None, :, None]
         qs = torch.as_tensor(q_sparse, dtype=torch.float32)
         qsn = (qs - self.qs_mean) / self.qs_std
         dn = (torch.as_tensor(d, dtype=torch.float32) - self.d_mean) / self.d_std
@@ -106,6 +127,8 @@ class Reconstructor:
             raise ValueError(f"future frames must be in 0..{W - 1}, got {future}")
         idx = window_indices(T, W, future)
         biases = self.static_biases(offsets)
+        # the daemon's signs, held from frame to frame (real-time order only: the current frame is the last)
+        anchors = held_anchors(sparse_pos, sparse_rot) if future == 0 else None
         learned = np.empty((T, len(PARENTS), 4))
         generator = np.empty_like(learned)
         K = self.phases if future == 0 else 1  # real future frames need no extrapolated ones
@@ -113,11 +136,12 @@ class Reconstructor:
             sel = idx[a : a + batch_size]
             if K == 1:
                 ik_rot, gen_rot, _ = self.infer_windows(sparse_pos[sel], sparse_rot[sel], offsets,
-                                                        frame=W - 1 - future, biases=biases)
+                                                        frame=W - 1 - future, biases=biases,
+                                                        anchors=None if anchors is None else anchors[a : a + batch_size])
             else:
                 pw, rw = phase_windows(sparse_pos[sel], sparse_rot[sel], K)  # (N, K, W, 6, .)
-                runs = [self.infer_windows(pw[:, k], rw[:, k], offsets, frame=W - 1 - k, biases=biases)
-                        for k in range(K)]
+                runs = [self.infer_windows(pw[:, k], rw[:, k], offsets, frame=W - 1 - k, biases=biases,
+                                           anchors=anchors[a : a + batch_size]) for k in range(K)]
                 ik_rot = blend_rotations(np.stack([r[0] for r in runs]))
                 gen_rot = blend_rotations(np.stack([r[1] for r in runs]))
             learned[a : a + batch_size] = local_from_root_space_rot(ik_rot, PARENTS)

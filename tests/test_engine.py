@@ -74,13 +74,17 @@ def test_refuses_wrong_sparse_joints_format_and_skeleton(onnx_model, tmp_path):
     path = _copy_with(onnx_model, tmp_path, sparse_joints=[0, 16, 20, 4, 8, 11])
     assert _refusal(path) == ("sparseposer.onnx: metadata field 'sparse_joints' expected [0, 16, 20, 4, 8, 12], "
                               "found [0, 16, 20, 4, 8, 11]")
-    path = _copy_with(onnx_model, tmp_path, format_version="5")
+    path = _copy_with(onnx_model, tmp_path, format_version="6")
     msg = _refusal(path)
-    assert msg == ("sparseposer.onnx: metadata field 'format_version' expected one of 2, 3, 4, found 5 "
+    assert msg == ("sparseposer.onnx: metadata field 'format_version' expected one of 2, 3, 4, 5, found 6 "
                    "(unknown format version)")
     path = _copy_with(onnx_model, tmp_path, format_version="1")  # an export from before the tick graph
-    assert _refusal(path) == ("sparseposer.onnx: metadata field 'format_version' expected one of 2, 3, 4, found 1 "
+    assert _refusal(path) == ("sparseposer.onnx: metadata field 'format_version' expected one of 2, 3, 4, 5, found 1 "
                               "(an export of an older version: re-export the checkpoint with sparseposer-export)")
+    path = _copy_with(onnx_model, tmp_path, sign_band="1.5")  # the sign anchor's band (format 5)
+    assert _refusal(path) == "sparseposer.onnx: metadata field 'sign_band' expected in [0, 1), found 1.5"
+    path = _copy_with(onnx_model, tmp_path, sign_band="0.0")  # a graph with sign_ref, metadata saying none
+    assert "graph inputs" in _refusal(path) and "sign_ref" in _refusal(path)
     path = _copy_with(onnx_model, tmp_path, smoothing={"open_chord": 0.05}, reach={})
     assert _refusal(path) == ("sparseposer.onnx: metadata field 'smoothing' expected {} (the pose smoothing comes "
                               "only with the reach step in the graph), found {'open_chord': 0.05}")

@@ -31,7 +31,7 @@ from model.kinematics import quat as tquat
 from tracker_daemon.engines import metadata as mm
 from tracker_daemon.engines import shift_ensemble
 from tracker_daemon.engines.onnx_engine import OnnxPoseEngine
-from tracker_daemon.kinematics import dualquat, fk
+from tracker_daemon.kinematics import dualquat, fk, quat
 from tracker_daemon.kinematics.skeleton import JOINT_NAMES, PARENTS, SPARSE_JOINTS
 from tracker_daemon.motion.resample import resample
 from tracker_daemon.motion.retarget import load_canonical
@@ -126,10 +126,14 @@ def test_tick_graph_front_and_back_equal_the_numpy_they_replace(walk_file, varie
         front, back = PhaseFront(64, K), BlendBack(K)
         for sp, sr, _, _ in wins:
             sr = sr * np.where(rng.random((64, 6, 1)) < 0.3, -1.0, 1.0)
-            want_q, want_d = shift_ensemble.phase_inputs(sp, sr, K)
-            with torch.no_grad():
-                q, d = front(torch.as_tensor(sp), torch.as_tensor(sr))
-            assert np.abs(q.numpy() - want_q).max() < 1e-12 and np.abs(d.numpy() - want_d).max() < 1e-12
+            # the sign anchor of the tick before: none (the identity), or a random one
+            for ref in (None, quat.normalize(rng.normal(size=(6, 4)))):
+                want_q, want_d = shift_ensemble.phase_inputs(sp, sr, K, sign_ref=ref)
+                graph_ref = np.tile([1.0, 0.0, 0.0, 0.0], (6, 1)) if ref is None else ref
+                with torch.no_grad():
+                    q, d, anchor = front(torch.as_tensor(sp), torch.as_tensor(sr), torch.as_tensor(graph_ref))
+                assert np.abs(q.numpy() - want_q).max() < 1e-12 and np.abs(d.numpy() - want_d).max() < 1e-12
+                assert np.abs(anchor.numpy() - want_q[0, -1, :, :4]).max() < 1e-12
         est = dualquat.normalize(rng.normal(size=(K, len(JOINT_NAMES), 8)))
         est[1:] *= np.where(rng.random((K - 1, len(JOINT_NAMES), 1)) < 0.5, -1.0, 1.0)  # estimates' signs differ
         with torch.no_grad():
@@ -188,17 +192,21 @@ def test_parity_onnxruntime_vs_torch_on_real_windows(onnx_model, loaded, walk_fi
             eng.set_skeleton(offsets)
             ref.set_skeleton(offsets)
             last_offsets = offsets
-        pw, rw = shift_ensemble.phase_windows(sp, sr, K)
-        q, d = dualquat.sparse_from_world(pw, rw)
+        # the engine holds its sign anchor from window to window (shift_ensemble.anchored_sign): the same here
+        q, d = shift_ensemble.phase_inputs(sp, sr, K, sign_ref=eng.sign_anchor)
+        anchor = q[0, -1, :, :4]
         want = shift_ensemble.blend(ref(q.astype(np.float32), d.astype(np.float32))[0].numpy().astype(float))
-        got = eng.infer_dq(sp, sr)
+        got = eng.infer_dq(sp, sr)  # a look: the anchor held, not moved
         worst_dq = max(worst_dq, float(np.abs(got - want).max()))
         # joint positions of the posed skeleton (local rotations, FK with the user's offsets), against
         # both this reference and the project's torch real-time inference (model/inference.py)
-        local = eng.infer(sp, sr)
+        local = eng.infer(sp, sr)  # a tick: it keeps this window's anchor for the next
+        np.testing.assert_allclose(eng.sign_anchor, anchor, atol=1e-6)
         pg = fk.forward_kinematics(local, root, offsets, PARENTS)[0]
+        pw, rw = shift_ensemble.phase_windows(sp, sr, K)
         rec_rot = shift_ensemble.blend_rotations(np.stack(
-            [rec.infer_windows(pw[k][None], rw[k][None], offsets, frame=W - 1 - k)[0][0] for k in range(K)]))
+            [rec.infer_windows(pw[k][None], rw[k][None], offsets, frame=W - 1 - k, anchors=anchor[None])[0][0]
+             for k in range(K)]))
         np.testing.assert_allclose(np.abs(np.sum(rec_rot * got[:, :4], axis=-1)), 1.0, atol=1e-5)
         for ref_local in (dualquat.local_from_root_space(want, PARENTS),
                           dualquat.local_from_root_space_rot(rec_rot, PARENTS)):
@@ -278,7 +286,9 @@ def test_files_pass_the_checker_and_are_self_contained(onnx_model):
     assert _count_nodes(rt.graph) < len(net.graph.node) + 120 + (850 if reach else 0)
     assert reach == any(n.op_type == "If" for n in rt.graph.node)  # every weight 0: the solve skipped
     assert [i.name for i in rt.graph.input][:3] == [mm.IN_WINDOW_POS, mm.IN_WINDOW_ROT, mm.IN_OFFSETS]
-    assert [o.name for o in rt.graph.output] == list(mm.REACH_TICK_OUTPUTS if reach else mm.TICK_OUTPUTS)
+    assert [o.name for o in rt.graph.output] == [*(mm.REACH_TICK_OUTPUTS if reach else mm.TICK_OUTPUTS), mm.OUT_SIGN_ANCHOR]
+    assert [i.name for i in rt.graph.input][3 + (reach and 1) + (2 if read_metadata(d / mm.REALTIME_FILE).smoothing else 0)] \
+        == mm.IN_SIGN_REF  # the last of the tick's own inputs, before the static encoder's
     assert [i.name for i in net.graph.input][:3] == [mm.IN_Q_SPARSE, mm.IN_DISPLACEMENT, mm.IN_OFFSETS]
     assert [o.name for o in net.graph.output] == [mm.OUT_DQ, mm.OUT_GENERATOR_DQ]
 

@@ -149,7 +149,8 @@ def test_out_of_reach_and_degenerate_targets_agree_with_numpy(reach_session):
 
 
 @pytest.mark.parametrize("settings", [{"legs": False}, {"twist_share": 0.0}, {"head_passes": 1},
-                                      {"shoulder_turn_deg": 0.0}, {"shoulder_turn_deg": 35.0}])
+                                      {"shoulder_turn_deg": 0.0}, {"shoulder_turn_deg": 35.0},
+                                      {"pole_mix": 0.0}, {"pole_mix": 0.2}])
 def test_other_settings_are_the_numpy_steps_too(settings):
     """The graph's settings (torch eager: the same module as exported)."""
     g = ReachGraph(**settings).eval()
@@ -192,7 +193,7 @@ def test_the_export_carries_the_reach_with_its_settings_and_checks_it(reach_mode
     m = onnx.load(str(out / mm.REALTIME_FILE), load_external_data=False)
     assert [i.name for i in m.graph.input][:4] == [mm.IN_WINDOW_POS, mm.IN_WINDOW_ROT, mm.IN_OFFSETS,
                                                    mm.IN_REACH_WEIGHT]
-    assert [o.name for o in m.graph.output] == list(mm.REACH_TICK_OUTPUTS)
+    assert [o.name for o in m.graph.output] == [*mm.REACH_TICK_OUTPUTS, mm.OUT_SIGN_ANCHOR]
     assert "reach" in eng.describe()
 
 

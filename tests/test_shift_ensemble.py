@@ -66,9 +66,37 @@ def test_phase_inputs_equal_the_training_preparation_of_each_window(walk_file):
         q, d = se.phase_inputs(sp, sr, K)
         pw, rw = se.phase_windows(sp, sr, K)
         q2, d2 = dualquat.sparse_from_world(pw, rw)
-        np.testing.assert_allclose(q, q2, atol=1e-12)
+        np.testing.assert_allclose(q[0], q2[0], atol=1e-12)  # window 0: the training's own, exactly
+        # every window: the training's up to one sign per sensor, the anchor (the current frame) w >= 0
+        sign = np.sign(np.sum(q[:, :, :, :4] * q2[:, :, :, :4], axis=-1))  # (K, W, S)
+        assert np.all(sign == sign[:, :1])
+        np.testing.assert_allclose(q, q2 * sign[..., None], atol=1e-12)
         np.testing.assert_allclose(d, d2, atol=1e-12)
-        assert np.all(q[:, -1, :, 0] >= 0)  # each window's own sign convention: its last frame w >= 0
+        k = np.arange(K)
+        assert np.all(q[k, sp.shape[0] - 1 - k, :, 0] >= 0)  # window k's current frame: index W-1-k
+
+
+def test_the_sign_anchor_holds_through_the_boundary_until_the_band():
+    """A sensor turning through 180 degrees from the root (w through 0, a wave) keeps its sign until w
+    is SIGN_BAND past 0, then flips once; canonical signs flip at w = 0 (issue 13's elbow glitches)."""
+    band = se.SIGN_BAND
+    angles = np.radians(np.arange(150.0, 260.0, 0.5))
+    real = quat.from_axis_angle(np.tile([[1.0, 0.0, 0.0]], (len(angles), 1)), angles)  # w = cos(a / 2)
+    ref, held = None, []
+    for r in real:
+        s = se.anchor_signs(r[None], ref, band)[0]
+        ref = (r * s)[None]
+        held.append(s)
+    held = np.array(held)
+    w = real[:, 0]
+    flips = np.flatnonzero(np.diff(held))
+    assert len(flips) == 1 and w[flips[0] + 1] < -band <= w[flips[0]]  # once, at -band
+    assert np.all(held[w >= -band] == 1.0)
+    canonical = se.anchor_signs(real, None, band)
+    np.testing.assert_array_equal(canonical, np.where(w < 0, -1.0, 1.0))  # no ref: w >= 0
+    # and back: from the flipped side, the sign holds until w is band past 0 the other way
+    back = se.anchor_signs(real[::-1], np.tile(ref, (len(real), 1)), band)
+    np.testing.assert_array_equal(back, np.where(real[::-1, 0] < band, -1.0, 1.0))
 
 
 def test_blend():

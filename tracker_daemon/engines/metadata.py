@@ -28,6 +28,9 @@ Three graphs make one model (see ``benchmarks/inference.md``):
   ``smooth_prev`` (J, 4) float32, the filter's last output (its ``network_local_rotations``), and
   ``smooth_alpha_min`` (1,) float32 (1: off, the network's pose as it is); the network's rotations
   are filtered before the reach, and ``network_local_rotations`` is the filtered pose.
+  With the sign anchor (metadata ``sign_band`` > 0, ``shift_ensemble.anchored_sign``), one more input,
+  last of the graph's own, ``sign_ref`` (6, 4) float64 (the tick before's anchor; the identity at
+  the first), and one more output, last, ``sign_anchor`` (6, 4) float64, this tick's.
   ``phases`` K is the shift ensemble (tracker_daemon/engines/shift_ensemble.py): K
   phase windows, their estimates blended in the graph; K = 1 is the paper's plain
   inference.
@@ -38,7 +41,8 @@ Three graphs make one model (see ``benchmarks/inference.md``):
   groups of K windows of one moment, element k of a group giving its frame W-1-k.
 
 Format version 2 is the one with the tick graph, 3 the one whose tick graph may carry the reach
-step, 4 the one whose tick graph may also carry the pose smoothing (all three read); version-1 files
+step, 4 the one whose tick graph may also carry the pose smoothing, 5 the one whose tick graph holds its
+sign convention from tick to tick (all four read); version-1 files
 (the network as the real-time graph) are refused: re-export the checkpoint with ``sparseposer-export``.
 """
 from __future__ import annotations
@@ -57,12 +61,14 @@ from tracker_daemon.kinematics.skeleton import (
 )
 
 FORMAT = "sparseposer-onnx"
+# 5: the tick graph's sign convention is anchored and held (input sign_ref, output sign_anchor, metadata
+# field sign_band; 4 and older: each window canonical at its own last frame, still read);
 # 4: the tick graph may carry the pose smoothing (inputs smooth_prev, smooth_alpha_min, metadata field
 # smoothing); 3: the reach step (input reach_weight, metadata field reach), no smoothing (still read: the
 # pose goes unsmoothed); 2: neither (still read: the daemon runs the reach in numpy after it);
 # 1: the network as the real-time graph (refused)
-FORMAT_VERSION = 4
-SUPPORTED_FORMAT_VERSIONS = (2, 3, 4)
+FORMAT_VERSION = 5
+SUPPORTED_FORMAT_VERSIONS = (2, 3, 4, 5)
 
 GRAPH_REALTIME = "realtime"
 GRAPH_STATIC = "static_encoder"
@@ -93,6 +99,9 @@ REACH_SETTINGS = ("legs", "head_passes", "twist_share")  # the keys of metadata 
 IN_SMOOTH_PREV = "smooth_prev"
 IN_SMOOTH_ALPHA = "smooth_alpha_min"
 SMOOTHING_SETTINGS = ("open_chord",)  # the keys of metadata ``smoothing``
+# with the sign anchor in the tick graph (metadata ``sign_band``)
+IN_SIGN_REF = "sign_ref"
+OUT_SIGN_ANCHOR = "sign_anchor"
 # the network graph (offline, dynamic batch): outputs OUT_DQ and OUT_GENERATOR_DQ
 IN_Q_SPARSE = "q_sparse"
 IN_DISPLACEMENT = "displacement"
@@ -126,6 +135,7 @@ class ModelMetadata:
     phases: int = 1  # shift-ensemble phases (realtime graphs)
     reach: dict[str, Any] = field(default_factory=dict)  # realtime: the reach step's settings in the graph ({}: none)
     smoothing: dict[str, Any] = field(default_factory=dict)  # realtime: the pose smoothing's settings ({}: none)
+    sign_band: float = 0.0  # realtime: the sign anchor's band (0: none, each window canonical at its last frame)
     config: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, str] = field(default_factory=dict)  # any other metadata_props, as found
 
@@ -154,6 +164,7 @@ class ModelMetadata:
             "phases": str(int(self.phases)),
             "reach": json.dumps(self.reach, sort_keys=True),
             "smoothing": json.dumps(self.smoothing, sort_keys=True),
+            "sign_band": repr(float(self.sign_band)),
             "config": json.dumps(self.config, sort_keys=True),
         }
         props.update({k: v for k, v in self.extra.items() if k not in props})
@@ -175,7 +186,7 @@ class ModelMetadata:
         known = {"format", "format_version", "graph", "batch", "joint_names", "parents", "reference_offsets",
                  "sparse_joints", "sparse_joint_names", "window", "fps", "future_frames", "model_version",
                  "training_split_hash", "static_graph", "static_outputs", "opset", "producer", "config", "phases",
-                 "reach", "smoothing"}
+                 "reach", "smoothing", "sign_band"}
         return cls(
             graph=_parse(props, "graph", str, source),
             joint_names=_parse(props, "joint_names", _json_list(str), source),
@@ -196,6 +207,7 @@ class ModelMetadata:
             phases=_parse(props, "phases", int, source) if "phases" in props else 1,
             reach=_parse(props, "reach", _json_dict, source) if props.get("reach") else {},  # absent: none
             smoothing=_parse(props, "smoothing", _json_dict, source) if props.get("smoothing") else {},
+            sign_band=_parse(props, "sign_band", float, source) if props.get("sign_band") else 0.0,
             config=json.loads(props["config"]) if props.get("config") else {},
             extra={k: v for k, v in props.items() if k not in known},
         )
@@ -271,6 +283,11 @@ class ModelMetadata:
             chord = self.smoothing["open_chord"]
             if not isinstance(chord, (int, float)) or not 0.0 < float(chord) <= 2.0:
                 raise bad("smoothing", "open_chord in (0, 2]", repr(chord))
+        if self.sign_band:
+            if self.graph != GRAPH_REALTIME:
+                raise bad("sign_band", "0 (only the tick graph holds its sign convention)", self.sign_band)
+            if not np.isfinite(self.sign_band) or not 0.0 < self.sign_band < 1.0:
+                raise bad("sign_band", "in [0, 1)", self.sign_band)
 
 
 def _parse(props: Mapping[str, str], name: str, kind, source: str):

@@ -45,6 +45,7 @@ from tracker_daemon.engines.metadata import (
     GRAPH_STATIC,
     IN_OFFSETS,
     IN_REACH_WEIGHT,
+    IN_SIGN_REF,
     IN_SMOOTH_ALPHA,
     IN_SMOOTH_PREV,
     IN_WINDOW_POS,
@@ -54,6 +55,7 @@ from tracker_daemon.engines.metadata import (
     OUT_LOCAL,
     OUT_NETWORK_LOCAL,
     OUT_Q_SPARSE,
+    OUT_SIGN_ANCHOR,
     REACH_TICK_OUTPUTS,
     REALTIME_FILE,
     STATIC_FILE,
@@ -192,10 +194,15 @@ class OnnxPoseEngine:
         if self.smoothing_settings is not None:
             _check_io(self._rt, path, IN_SMOOTH_PREV, (J, 4))
             _check_io(self._rt, path, IN_SMOOTH_ALPHA, (1,))
+        # the sign anchor in the graph (format 5): the window's sign convention held from tick to tick
+        self.sign_band = float(meta.sign_band)
+        if self.sign_band:
+            _check_io(self._rt, path, IN_SIGN_REF, (S, 4), dtype="double")
+            _check_io(self._rt, path, OUT_SIGN_ANCHOR, (S, 4), "output", dtype="double")
         self._static_names = [o.name for o in self._st.get_outputs()]
         rt_inputs = {i.name for i in self._rt.get_inputs()}
         missing = [n for n in self._static_names if n not in rt_inputs]
-        n_own = 3 + (self.reach_settings is not None) + 2 * (self.smoothing_settings is not None)
+        n_own = 3 + (self.reach_settings is not None) + 2 * (self.smoothing_settings is not None) + bool(self.sign_band)
         if missing or len(rt_inputs) != n_own + len(self._static_names):
             raise MetadataError(f"{path.name}: graph inputs {sorted(rt_inputs)} do not match the static encoder's "
                                 f"outputs {self._static_names} and metadata 'reach' {meta.reach}, 'smoothing' {meta.smoothing} "
@@ -204,7 +211,14 @@ class OnnxPoseEngine:
         # preallocated: what a tick asks for (with the reach in the graph, the network's pose is its own output)
         self._local_only = [OUT_LOCAL] if self.reach_settings is None else [OUT_NETWORK_LOCAL]
         self._both = [OUT_NETWORK_LOCAL, OUT_LOCAL]
+        if self.sign_band:  # a tick also takes this tick's sign anchor, for the next
+            self._local_only.append(OUT_SIGN_ANCHOR)
+            self._both.append(OUT_SIGN_ANCHOR)
+        self._no_anchor = np.zeros((S, 4))
+        self._no_anchor[:, 0] = 1.0  # the identity: the current frame canonical (w >= 0)
         self._outputs = list(TICK_OUTPUTS if self.reach_settings is None else REACH_TICK_OUTPUTS)
+        if self.sign_band:
+            self._outputs.append(OUT_SIGN_ANCHOR)
         self._no_reach = np.zeros(N_SPARSE)
         self._alpha_off = np.ones(1, dtype=np.float32)
         self._identity = np.zeros((J, 4), dtype=np.float32)
@@ -236,6 +250,8 @@ class OnnxPoseEngine:
         if self.smoothing_settings is not None:  # off: the calls that do not filter
             self._feed[IN_SMOOTH_PREV] = self._identity
             self._feed[IN_SMOOTH_ALPHA] = self._alpha_off
+        if self.sign_band:
+            self._feed[IN_SIGN_REF] = self._no_anchor
         self._smoothed = None
         self._prev = None
         self._prev_reached = None
@@ -308,20 +324,31 @@ class OnnxPoseEngine:
         self._prev_reached = reached = _aligned(reached.astype(np.float64), self._prev_reached)
         return net, reached
 
+    @property
+    def sign_anchor(self) -> np.ndarray | None:
+        """(6, 4) the sign anchor the next tick starts from (``shift_ensemble.anchored_sign``; the
+        identity: none yet), or None for a file without one (format 4 and older)."""
+        return np.array(self._feed[IN_SIGN_REF]) if self.sign_band and self._feed is not None else None
+
     def _run_tick(self, names: list[str], feed: dict[str, np.ndarray]) -> list[np.ndarray]:
-        """A tick's run (``names[0]``: the network's pose): with the smoothing in the graph, the filter on
-        from its last output (none yet: passed through, and it starts), and this output kept as its past."""
-        if self.smoothing_settings is None:
-            return self._run(names, feed)
-        if self._smoothed is not None:
+        """A tick's run (``names[0]``: the network's pose). With the smoothing in the graph, the filter on
+        from its last output (none yet: passed through, and it starts), and this output kept as its past;
+        with the sign anchor, this tick's kept for the next (``names``' last, not returned)."""
+        if self.smoothing_settings is not None and self._smoothed is not None:
             feed[IN_SMOOTH_PREV] = self._smoothed
             feed[IN_SMOOTH_ALPHA] = self._alpha_on
         try:
             outs = self._run(names, feed)
         finally:
-            feed[IN_SMOOTH_PREV] = self._identity
-            feed[IN_SMOOTH_ALPHA] = self._alpha_off
-        self._keep_smoothed(outs[0])
+            if self.smoothing_settings is not None:
+                feed[IN_SMOOTH_PREV] = self._identity
+                feed[IN_SMOOTH_ALPHA] = self._alpha_off
+        if self.sign_band:
+            anchor = outs.pop()
+            # a window that was not finite must not anchor the next: the next starts canonical instead
+            feed[IN_SIGN_REF] = anchor if np.isfinite(anchor).all() else self._no_anchor
+        if self.smoothing_settings is not None:
+            self._keep_smoothed(outs[0])
         return outs
 
     def _keep_smoothed(self, local: np.ndarray) -> None:

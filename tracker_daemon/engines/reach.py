@@ -7,7 +7,9 @@ solves the last few centimetres analytically and touches nothing else:
 
 - **arms and legs**: a two-bone solve (law of cosines, ``analytic_ik.two_bone_ik``) that puts
   the wrist on the controller's joint, or the ankle where the foot tracker's joint (the toes)
-  needs it, keeping the network's own swivel (its elbow or knee) as the pole; then the hand takes
+  needs it, keeping the network's own swivel (its elbow or knee) as the pole (an arm's with
+  ``pole_mix``, 5 cm, of the IK baseline's elbow direction added: a nearly straight arm's own bend is
+  a few millimetres, and its swivel flickered with the network's wobble); then the hand takes
   the controller's rotation, and the toes the foot tracker's (the calibration measured the tracker's
   joint at the toes), the foot turned with them by the network's bend of the toes;
 - **forearm twist**: of the hand's twist about the forearm (pronation and supination), the forearm
@@ -41,7 +43,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tracker_daemon.engines.analytic_ik import two_bone_ik
+from tracker_daemon.engines.analytic_ik import IKBaselineConfig, two_bone_ik
 from tracker_daemon.kinematics import quat
 from tracker_daemon.kinematics.fk import forward_kinematics_frame
 from tracker_daemon.kinematics.skeleton import JOINT_INDEX, LIMB_CHAINS, PARENTS
@@ -58,6 +60,10 @@ SHOULDER_REACH = 0.9995
 SHOULDER_GAIN = 1.5  # the clavicle's turn per overshoot, at most, in radians per (metre / clavicle length)
 # (3 turned a shoulder 4.5 degrees a tick as a hand moved out of reach; 1 and 1.5 scored the same on the
 # tuning logs as 3, and 1.5 still puts a hand exactly on a controller a centimetre out)
+# the IK baseline's elbow direction in the chest's frame (x left, y up, z forward), the left arm's
+# (analytic_ik.IKBaselineConfig: down, back and a little out); its knee direction is the hips' forward
+_IK_ELBOW = np.array([IKBaselineConfig.elbow_out, -IKBaselineConfig.elbow_down, -IKBaselineConfig.elbow_back])
+POLE_MIX = 0.05
 SHOULDER_PLANE = 1e-9  # sin of the angle under which clavicle and target are taken as one line (no turn)
 
 
@@ -70,6 +76,9 @@ class Limb:
     toes: int | None  # legs: the toes (the sparse joint)
     fallback_pole: np.ndarray
     shoulder: int | None = None  # arms: the clavicle joint (the upper arm's parent)
+    # arms: the analytic IK baseline's elbow direction in the chest's frame, unit, mixed into the pole
+    # (ReachStep.pole_mix); legs: none (zero: the knee is the network's alone)
+    ik_pole: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
 def limbs() -> list[Limb]:
@@ -80,7 +89,9 @@ def limbs() -> list[Limb]:
             continue
         chain = LIMB_CHAINS[s.limb]  # shoulder/hip .. end effector
         if s.limb.endswith("arm"):
-            out.append(Limb(SENSOR_INDEX[s.role], chain[1], chain[2], chain[3], None, _DOWN, chain[0]))
+            side = 1.0 if s.limb.startswith("left") else -1.0
+            out.append(Limb(SENSOR_INDEX[s.role], chain[1], chain[2], chain[3], None, _DOWN, chain[0],
+                            _unit(_IK_ELBOW * np.array([side, 1.0, 1.0]))))
         else:
             out.append(Limb(SENSOR_INDEX[s.role], chain[0], chain[1], chain[2], chain[3], _FWD))
     return out
@@ -94,6 +105,10 @@ class ReachStep:
     head_passes: int = 3  # damped CCD passes over the spine (more: closer, and dearer)
     twist_share: float = 0.5  # of the hand's twist about the forearm, the forearm's part (0: all at the wrist)
     shoulder_turn_deg: float = 20.0  # the most a clavicle turns for a controller out of the arm's reach (0: never)
+    # metres of the IK baseline's elbow direction added to the network's elbow as the arm's pole: where the
+    # network's own bend is a few millimetres its swivel flickers with them, and this steadies it (0: the
+    # network's alone; chosen on tuning logs of training styles, benchmarks/e2e.md; the knees keep theirs)
+    pole_mix: float = POLE_MIX
     _limbs: list[Limb] = field(default_factory=limbs)
     # per sensor, how much of the correction is applied (1 from the start: there is no earlier frame to
     # jump from; it eases out and back in as its device stops and starts tracking)
@@ -102,7 +117,7 @@ class ReachStep:
     def settings(self) -> dict:
         """What the solve depends on besides the skeleton (an engine's graph must solve with the same)."""
         return {"legs": bool(self.legs), "head_passes": int(self.head_passes), "twist_share": float(self.twist_share),
-                "shoulder_turn_deg": float(self.shoulder_turn_deg)}
+                "shoulder_turn_deg": float(self.shoulder_turn_deg), "pole_mix": float(self.pole_mix)}
 
     @property
     def weight(self) -> np.ndarray:
@@ -188,15 +203,20 @@ class ReachStep:
         a, p_lower, p_end = pos[limb.upper], pos[limb.lower], pos[limb.end]
         r_upper, r_lower = rot[limb.upper], rot[limb.lower]
         parent = rot[PARENTS[limb.upper]]
+        bend = p_lower - a  # the pole: the network's elbow or knee
+        if self.pole_mix > 0 and limb.ik_pole.any():  # and a little of the IK baseline's (arms: in the chest's frame)
+            frame = rot[PARENTS[limb.shoulder if limb.shoulder is not None else limb.upper]]
+            bend = bend + self.pole_mix * quat.rotate(frame, limb.ik_pole)
         if limb.shoulder is not None:
             turn = shoulder_turn(pos[limb.shoulder], a, end_target, (l1 + l2) * SHOULDER_REACH,
                                  np.radians(self.shoulder_turn_deg))
             if turn is not None:  # the clavicle and the arm on it turned about the shoulder joint
                 s = pos[limb.shoulder]
                 a, p_lower, p_end = (s + quat.rotate(turn, p - s) for p in (a, p_lower, p_end))
+                bend = quat.rotate(turn, bend)
                 r_upper, r_lower, parent = (quat.mul(turn, r) for r in (r_upper, r_lower, parent))
                 local[limb.shoulder] = quat.normalize(quat.mul(quat.conj(rot[PARENTS[limb.shoulder]]), parent))
-        mid, u1, u2 = two_bone_ik(a, end_target, l1, l2, p_lower - a, limb.fallback_pole)
+        mid, u1, u2 = two_bone_ik(a, end_target, l1, l2, bend, limb.fallback_pole)
         old_u1 = p_lower - a
         old_u2 = p_end - p_lower
         swing1 = quat.between(old_u1, u1)
@@ -246,6 +266,10 @@ def shoulder_turn(shoulder: np.ndarray, upper: np.ndarray, target: np.ndarray, r
 # there), so it never turns over in one tick. Forearms rarely twist that far: pronation to supination
 # spans about 180 degrees in all.
 TWIST_TAPER_FROM = np.radians(120.0) / 2.0  # as a half angle
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
 
 
 def twist_taper(half: float) -> float:

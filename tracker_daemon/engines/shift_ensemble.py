@@ -12,12 +12,51 @@ and angular), so that t sits at window index 63-k, on another phase of the grid;
 nothing from the future is used. The K estimates are blended as dual quaternions
 (linear blending, signs aligned to the first; DLB of Kavan et al.). K = 1 is the
 paper's plain real-time inference.
+
+**The sign of a window.** A rotation is q or -q; the network was trained on windows whose last frame
+has w >= 0, earlier frames following by continuity (``dualquat.canonical_sign``). A hand turned
+about 180 degrees from the pelvis sits on that boundary (a wave, a palm turned up overhead): as its
+w crosses 0 the whole window of that sensor flips sign, and the network, which is not sign-invariant
+there, answered 50-100 degrees apart on the arm from one tick to the next (issue 13: a waving arm's
+elbow and both clavicles). So the daemon's windows share one anchor, the current frame, and its sign
+holds from tick to tick (``sign_ref``, the last tick's anchor) until w is ``SIGN_BAND`` past the
+boundary; only then does it flip, where the network sees the canonical side clearly. Without a
+``sign_ref`` (the first tick) the anchor is canonical: w >= 0.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from tracker_daemon.kinematics import dualquat, quat
+
+# How far past the hemisphere boundary (in w, the rotation's real part) a sensor's window keeps the sign of
+# the tick before (0: every window canonical at its current frame). Chosen on tuning logs of training
+# styles (benchmarks/e2e.md): 0.15 and 0.3 scored the same; 0.3 is about 35 degrees past the boundary.
+SIGN_BAND = 0.3
+
+
+def anchor_signs(real: np.ndarray, ref: np.ndarray | None, band: float = SIGN_BAND) -> np.ndarray:
+    """The sign (S,) the current frame's root-space rotations ``real`` (S, 4) take: the one that
+    agrees with ``ref`` (S, 4), the last tick's anchor (None: the identity, so w >= 0), unless that
+    puts w below ``-band``."""
+    real = np.asarray(real, dtype=float)
+    ref = np.array([1.0, 0.0, 0.0, 0.0]) if ref is None else np.asarray(ref, dtype=float)
+    # agreeing with ref unless that puts w below -band: the raw rotation flips where w is below -band
+    # (it agrees with ref) or below +band (it does not; the graph's form, export/tick_graph.py)
+    return np.where(real[..., 0] < np.sign(np.sum(real * ref, axis=-1)) * -band, -1.0, 1.0)
+
+
+def anchored_sign(frames: np.ndarray, anchor: int, ref: np.ndarray | None, band: float = SIGN_BAND) -> np.ndarray:
+    """Root-space DQs (F, S, 8) with one sign convention: frame ``anchor`` signed by
+    :func:`anchor_signs`, every other frame by continuity with it."""
+    frames = np.asarray(frames, dtype=float)
+    r = frames[..., :4]
+    step = np.where(np.sum(r[:-1] * r[1:], axis=-1) < 0, -1.0, 1.0)  # (F-1, S): frame i against i+1
+    at = anchor_signs(r[anchor], ref, band)
+    back = np.flip(np.cumprod(np.flip(step[:anchor], 0), 0), 0)  # frame i < anchor: the flips i .. anchor-1
+    ahead = np.cumprod(step[anchor:], 0)  # frame i > anchor (the extrapolated ones): the flips anchor .. i-1
+    sign = np.concatenate([back * at, at[None], ahead * at])
+    return frames * sign[..., None]
 
 
 def extrapolate(pos: np.ndarray, rot: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -57,22 +96,23 @@ def phase_windows(pos: np.ndarray, rot: np.ndarray, phases: int) -> tuple[np.nda
     return np.stack(ps, axis=-4), np.stack(qs, axis=-4)
 
 
-def phase_inputs(pos: np.ndarray, rot: np.ndarray, phases: int) -> tuple[np.ndarray, np.ndarray]:
+def phase_inputs(pos: np.ndarray, rot: np.ndarray, phases: int, sign_ref: np.ndarray | None = None,
+                 band: float = SIGN_BAND) -> tuple[np.ndarray, np.ndarray]:
     """The network input of the K phase windows of one window (W, S, 3/4): q_sparse
-    (K, W, S, 8) and displacement (K, W, 3), equal to ``dualquat.sparse_from_world`` on
-    each of :func:`phase_windows` but with the per-frame work done once (the daemon's path)."""
+    (K, W, S, 8) and displacement (K, W, 3), ``dualquat.sparse_from_world`` on each of
+    :func:`phase_windows` with the per-frame work done once (the daemon's path), the signs
+    anchored at the current frame (:func:`anchored_sign`; ``sign_ref`` (S, 4): the last tick's
+    anchor, ``q_sparse[0, -1, :, :4]``). Without ``sign_ref``, window 0 is the training's own
+    preparation exactly."""
     pos = np.asarray(pos, dtype=float)
     rot = np.asarray(rot, dtype=float)
     W = pos.shape[0]
-    if phases == 1:
-        q, d = dualquat.sparse_from_world(pos, rot)
-        return q[None], d[None]
     ext_p, ext_q = extrapolate(pos, rot, phases - 1)
     all_p = np.concatenate([pos, ext_p])
     all_q = np.concatenate([rot, ext_q])
-    frames = dualquat.root_space_from_world(all_p, all_q)  # per frame: shared by the windows
+    frames = anchored_sign(dualquat.root_space_from_world(all_p, all_q), W - 1, sign_ref, band)
     idx = np.arange(phases)[:, None] + np.arange(W)[None, :]  # (K, W)
-    q = dualquat.canonical_sign(frames[idx])  # each window's own sign convention
+    q = frames[idx]
     root = all_p[:, 0]
     step = np.zeros_like(root)
     step[1:] = root[1:] - root[:-1]
