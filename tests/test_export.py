@@ -116,8 +116,8 @@ def test_graph_rewrites_equal_the_trained_modules():
 
 
 def test_tick_graph_front_and_back_equal_the_numpy_they_replace(walk_file, varied_file):
-    """The graph's phase windows, root-space DQs with each window's sign convention and the
-    displacement are ``shift_ensemble.phase_inputs``; its blend and local rotations are
+    """The graph's phase windows, root-space DQs with the sign anchored at the current frame (and
+    held from the tick before's anchor) and the displacement are ``shift_ensemble.phase_inputs``; its blend and local rotations are
     ``shift_ensemble.blend`` and ``dualquat.local_from_root_space`` (real windows, with
     devices' quaternion signs flipped at random, as a tracker's stream may have them)."""
     rng = np.random.default_rng(0)
