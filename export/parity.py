@@ -129,9 +129,7 @@ def no_sign_anchor(session) -> dict[str, np.ndarray]:
     ``shift_ensemble.phase_inputs`` without a ``sign_ref`` prepares it)."""
     if mm.IN_SIGN_REF not in {i.name for i in session.get_inputs()}:
         return {}
-    ref = np.zeros((6, 4))
-    ref[:, 0] = 1.0
-    return {mm.IN_SIGN_REF: ref}
+    return {mm.IN_SIGN_REF: shift_ensemble.no_anchor()}
 
 
 def _smoothing_off() -> dict[str, np.ndarray]:

@@ -63,6 +63,7 @@ from tracker_daemon.engines.metadata import (
     MetadataError,
     ModelMetadata,
 )
+from tracker_daemon.engines.shift_ensemble import no_anchor
 from tracker_daemon.engines.smoothing import DEFAULT_SMOOTHING, min_alpha
 from tracker_daemon.kinematics.skeleton import JOINT_NAMES, PARENTS, SPARSE_JOINTS
 from tracker_daemon.paths import DEFAULT_MODEL_DIR
@@ -214,8 +215,7 @@ class OnnxPoseEngine:
         if self.sign_band:  # a tick also takes this tick's sign anchor, for the next
             self._local_only.append(OUT_SIGN_ANCHOR)
             self._both.append(OUT_SIGN_ANCHOR)
-        self._no_anchor = np.zeros((S, 4))
-        self._no_anchor[:, 0] = 1.0  # the identity: the current frame canonical (w >= 0)
+        self._no_anchor = no_anchor(S)  # the current frame canonical (w >= 0)
         self._outputs = list(TICK_OUTPUTS if self.reach_settings is None else REACH_TICK_OUTPUTS)
         if self.sign_band:
             self._outputs.append(OUT_SIGN_ANCHOR)

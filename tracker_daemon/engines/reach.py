@@ -90,8 +90,9 @@ def limbs() -> list[Limb]:
         chain = LIMB_CHAINS[s.limb]  # shoulder/hip .. end effector
         if s.limb.endswith("arm"):
             side = 1.0 if s.limb.startswith("left") else -1.0
+            elbow = _IK_ELBOW * np.array([side, 1.0, 1.0])
             out.append(Limb(SENSOR_INDEX[s.role], chain[1], chain[2], chain[3], None, _DOWN, chain[0],
-                            _unit(_IK_ELBOW * np.array([side, 1.0, 1.0]))))
+                            elbow / np.linalg.norm(elbow)))
         else:
             out.append(Limb(SENSOR_INDEX[s.role], chain[0], chain[1], chain[2], chain[3], _FWD))
     return out
@@ -266,10 +267,6 @@ def shoulder_turn(shoulder: np.ndarray, upper: np.ndarray, target: np.ndarray, r
 # there), so it never turns over in one tick. Forearms rarely twist that far: pronation to supination
 # spans about 180 degrees in all.
 TWIST_TAPER_FROM = np.radians(120.0) / 2.0  # as a half angle
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v)
 
 
 def twist_taper(half: float) -> float:
