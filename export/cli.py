@@ -11,6 +11,12 @@ blended inside, then the reach step unless ``--no-reach``) and ``sparseposer_sta
 plus ``sparseposer_batch.onnx`` (the network alone, dynamic batch, offline) with
 ``--dynamic-batch``; checks them against torch eager before replacing anything.
 ``--bench`` then times torch eager vs onnxruntime per frame, single-threaded, side by side.
+
+    sparseposer-export --reach-graph [OUT]
+
+writes only the reach step's graph (default ``tracker_daemon/assets/reach.onnx``, shipped with the
+runtime: the IK engine's reach). It has no weights; re-export it after changing ``engines/reach.py``
+(a test compares the shipped file with the numpy step).
 """
 from __future__ import annotations
 
@@ -22,10 +28,10 @@ from pathlib import Path
 import torch
 
 from export.bench import format_table, run_bench, write_json
-from export.onnx_export import DEFAULT_OPSET, export_model
+from export.onnx_export import DEFAULT_OPSET, export_model, export_reach_graph
 from model.checkpoint import load_checkpoint
 from tracker_daemon.engines import metadata as mm
-from tracker_daemon.paths import DEFAULT_MODEL_DIR
+from tracker_daemon.paths import DEFAULT_MODEL_DIR, REACH_GRAPH
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -45,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="leave the reach step out of the tick graph (the daemon then runs it in numpy)")
     ap.add_argument("--no-smoothing", action="store_true",
                     help="leave the pose smoothing out of the tick graph (tracker_daemon/engines/smoothing.py)")
+    ap.add_argument("--reach-graph", nargs="?", const=str(REACH_GRAPH), default=None, metavar="OUT",
+                    help="export only the reach step's graph, the IK engine's (no checkpoint needed; default "
+                         "tracker_daemon/assets/reach.onnx), and stop")
     ap.add_argument("--bench", action="store_true", help="benchmark torch eager vs onnxruntime afterwards")
     ap.add_argument("--json", default=None, help="write the benchmark result here (JSON)")
     ap.add_argument("--iterations", type=int, default=2000, help="timed iterations per variant (default 2000)")
@@ -58,6 +67,15 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    if args.reach_graph is not None:
+        torch.set_num_threads(1)
+        try:
+            path = export_reach_graph(args.reach_graph, opset=args.opset or DEFAULT_OPSET)
+        except (RuntimeError, ValueError, OSError) as e:
+            print(f"sparseposer-export: {args.reach_graph}: {e}", file=sys.stderr)
+            return 1
+        print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB)")
+        return 0
     ckpt = Path(args.checkpoint)
     out = Path(args.out) if args.out else DEFAULT_MODEL_DIR
     if not ckpt.exists():

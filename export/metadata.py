@@ -72,10 +72,11 @@ def metadata_for(loaded, graph: str, *, batch: str = "1", static_graph: str = ""
     )
 
 
-def write_metadata(model, meta: ModelMetadata) -> None:
-    """Replace an ``onnx.ModelProto``'s metadata_props with ``meta``."""
+def write_metadata(model, meta: ModelMetadata | dict[str, str]) -> None:
+    """Replace an ``onnx.ModelProto``'s metadata_props with ``meta`` (a model's, or the props of
+    another kind of file: the reach graph's)."""
     del model.metadata_props[:]
-    for k, v in meta.to_props().items():
+    for k, v in (meta.to_props() if isinstance(meta, ModelMetadata) else meta).items():
         p = model.metadata_props.add()
         p.key, p.value = k, v
 

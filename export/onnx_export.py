@@ -14,6 +14,7 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn as nn
 
@@ -33,9 +34,15 @@ from model.checkpoint import Loaded, load_checkpoint
 from model.generator import DQ
 from tracker_daemon.engines import metadata as mm
 from tracker_daemon.engines.reach import ReachStep
+from tracker_daemon.engines.reach_session import REACH_INPUTS, REACH_OUTPUT, reach_props
 from tracker_daemon.engines.smoothing import OPEN_CHORD
 from tracker_daemon.files.atomic import write_atomic
-from tracker_daemon.kinematics.skeleton import N_JOINTS, REFERENCE_OFFSETS
+from tracker_daemon.kinematics.skeleton import (
+    N_JOINTS,
+    REFERENCE_OFFSETS,
+    SPARSE_JOINTS,
+)
+from tracker_daemon.paths import REACH_GRAPH
 
 log = logging.getLogger(__name__)
 
@@ -170,6 +177,25 @@ def export_model(checkpoint: str | Path | Loaded, out_dir: str | Path, *, dynami
         res.parity = verify_parity(loaded, res.realtime, res.static, res.batch, K)
     log.info("exported %s", ", ".join(str(p) for p in res.files))
     return res
+
+
+def export_reach_graph(path: str | Path = REACH_GRAPH, *, opset: int = DEFAULT_OPSET,
+                       ort_optimize: bool = True) -> Path:
+    """The reach step's graph alone (``tracker_daemon/engines/reach_session.py``: the IK engine's reach),
+    with ``ReachStep``'s default settings; it has no weights, so it is exported without a checkpoint."""
+    rng = np.random.default_rng(0)
+    local = np.tile([1.0, 0.0, 0.0, 0.0], (N_JOINTS, 1)) + rng.normal(0.0, 0.05, (N_JOINTS, 4))
+    local /= np.linalg.norm(local, axis=-1, keepdims=True)
+    target_pos = np.asarray(REFERENCE_OFFSETS)[SPARSE_JOINTS] + rng.normal(0.0, 0.05, (6, 3))
+    target_rot = np.tile([1.0, 0.0, 0.0, 0.0], (6, 1))
+    args = tuple(torch.as_tensor(a, dtype=torch.float64)
+                 for a in (local, target_pos, target_rot, REFERENCE_OFFSETS, np.full(6, 0.5)))
+    settings = reach_settings()
+    proto = _to_onnx(ReachGraph(**settings).eval(), args, list(REACH_INPUTS), [REACH_OUTPUT], opset)
+    props = reach_props(settings, opset, f"torch {torch.__version__} dynamo exporter")
+    out = finalize(proto, props, Path(path), ort_optimize)
+    log.info("exported %s", out)
+    return out
 
 
 def reach_settings() -> dict:

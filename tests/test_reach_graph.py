@@ -1,7 +1,7 @@
 """The reach step in the tick graph (issue 15): the graph's twin (export/reach_graph.py) equals the
 numpy step (tracker_daemon/engines/reach.py) through real onnxruntime sessions; the exported tick
 graph carries it with its weights; the daemon hands it the solve and keeps the numpy one where it
-must (the IK engine, a file without it, the ticks where the tracking state steadies a limb)."""
+must (an engine without it, a file without it, the ticks where the tracking state steadies a limb)."""
 from __future__ import annotations
 
 import numpy as np
@@ -13,7 +13,7 @@ from test_reach import (
 )
 
 from export.metadata import read_metadata
-from export.onnx_export import DEFAULT_OPSET, _to_onnx, export_model
+from export.onnx_export import export_model, export_reach_graph
 from export.reach_graph import ReachGraph
 from export.reference import prepare
 from model.checkpoint import load_checkpoint
@@ -22,8 +22,9 @@ from tracker_daemon.backends.replay import ReplayBackend
 from tracker_daemon.daemon import Daemon
 from tracker_daemon.engines import metadata as mm
 from tracker_daemon.engines.ik_engine import IKPoseEngine
-from tracker_daemon.engines.onnx_engine import OnnxPoseEngine, session_options
+from tracker_daemon.engines.onnx_engine import OnnxPoseEngine
 from tracker_daemon.engines.reach import ReachStep
+from tracker_daemon.engines.reach_session import ReachSession
 from tracker_daemon.kinematics import quat
 from tracker_daemon.kinematics.fk import forward_kinematics_frame
 from tracker_daemon.kinematics.skeleton import (
@@ -39,7 +40,6 @@ from tracker_daemon.paths import EXAMPLES_DIR
 J = JOINT_INDEX
 ROOT = np.array([0.1, 0.95, -0.2])
 MM, DEG = 1.0, 0.05  # the issue's bounds: joint positions and local rotations, graph vs numpy
-INPUTS = ["local", "target_pos", "target_rot", "offsets", "weight"]
 
 
 def _targets(local: np.ndarray, nudge: float, seed: int, offsets=REFERENCE_OFFSETS) -> tuple[np.ndarray, np.ndarray]:
@@ -61,20 +61,15 @@ def _error(got: np.ndarray, want: np.ndarray, root: np.ndarray, offsets: np.ndar
 
 @pytest.fixture(scope="module")
 def reach_session(tmp_path_factory):
-    """The graph's reach alone, exported as the tick graph's is (the dynamo exporter and its
-    optimiser), run by onnxruntime with the engine's session options."""
-    import onnxruntime as ort
-
-    net = _pose(0)
-    tp, tq = _targets(net, 0.1, 1)
-    args = tuple(torch.as_tensor(a) for a in (net, tp, tq, REFERENCE_OFFSETS, np.full(6, 0.5)))
-    path = tmp_path_factory.mktemp("reach") / "reach.onnx"
-    onnx.save(_to_onnx(ReachGraph().eval(), args, INPUTS, ["out"], DEFAULT_OPSET), str(path))
-    session = ort.InferenceSession(str(path), session_options(1), providers=["CPUExecutionProvider"])
+    """The graph's reach alone, exported as the IK engine's is (``export_reach_graph``: the dynamo
+    exporter and its optimiser, as the tick graph's), run by onnxruntime with the engine's session
+    options (``ReachSession``)."""
+    path = export_reach_graph(tmp_path_factory.mktemp("reach") / "reach.onnx")
+    session = ReachSession(path)
 
     def run(local, target_pos, target_rot, weight, offsets=REFERENCE_OFFSETS):
-        feed = dict(zip(INPUTS, (local, target_pos, target_rot, np.asarray(offsets, float), np.asarray(weight, float))))
-        return session.run(None, feed)[0]
+        session.set_offsets(offsets)
+        return session.solve(local, target_pos, target_rot, weight)
 
     return run
 
@@ -268,7 +263,7 @@ def test_the_daemon_hands_the_reach_to_the_graph_and_keeps_numpy_where_a_limb_is
 
 
 def test_engines_without_the_reach_in_their_graph_keep_the_numpy_solve(reach_model):
-    d, frames = _replay(IKPoseEngine())
+    d, frames = _replay(IKPoseEngine(reach_graph=None))  # (with the shipped one: tests/test_reach_session.py)
     assert not d.reach_in_graph and d.reach_graph_ticks == 0 and d.reach is not None
     assert sum(f is not None for f in frames) > 100
     # settings the graph was not exported with: the daemon does not hand the solve over

@@ -10,3 +10,6 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_MODEL_DIR = REPO_ROOT / "model" / "default"
 EXAMPLES_DIR = REPO_ROOT / "examples"
+# Files the runtime itself ships (not a model's): the reach step's graph for the IK engine.
+ASSETS_DIR = Path(__file__).resolve().parent / "assets"
+REACH_GRAPH = ASSETS_DIR / "reach.onnx"

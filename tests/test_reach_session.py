@@ -1,0 +1,80 @@
+"""The reach graph that ships with the runtime (tracker_daemon/assets/reach.onnx, issue 15's cheap IK
+engine): it is the numpy step of today's code (re-export it after changing engines/reach.py:
+``sparseposer-export --reach-graph``), the IK engine hands the daemon its solve through it, and a
+missing or foreign file costs speed, never the body."""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+from test_reach import _pose
+from test_reach_graph import ROOT, _error, _replay, _targets
+
+from tracker_daemon.engines.ik_engine import IKPoseEngine
+from tracker_daemon.engines.reach import ReachStep
+from tracker_daemon.engines.reach_session import (
+    ReachGraphError,
+    ReachSession,
+    open_reach_session,
+)
+from tracker_daemon.kinematics.skeleton import REFERENCE_OFFSETS
+from tracker_daemon.paths import DEFAULT_MODEL_DIR, REACH_GRAPH
+
+
+def test_the_shipped_reach_graph_solves_with_the_numpy_steps_settings():
+    assert REACH_GRAPH.is_file(), f"{REACH_GRAPH} missing: sparseposer-export --reach-graph"
+    s = ReachSession()
+    assert s.settings == ReachStep(REFERENCE_OFFSETS).settings(), \
+        "engines/reach.py changed: re-export the reach graph (sparseposer-export --reach-graph)"
+
+
+def test_the_shipped_reach_graph_is_the_numpy_step():
+    """Not only the settings: the arithmetic of today's engines/reach.py, on random poses, weights and
+    skeletons (a change to the solve that keeps its settings must re-export the file too)."""
+    s = ReachSession()
+    rng = np.random.default_rng(3)
+    worst_mm = worst_deg = 0.0
+    for seed in range(8):
+        offsets = REFERENCE_OFFSETS * rng.uniform(0.85, 1.15)
+        s.set_offsets(offsets)
+        net = _pose(seed)
+        tp, tq = _targets(net, 0.1, seed + 50, offsets)
+        for w in (np.ones(6), rng.uniform(0.0, 1.0, 6)):
+            want = ReachStep(offsets).solve(net, ROOT, tp, tq, w)
+            mm_, deg = _error(s.solve(net, tp, tq, w), want, ROOT, offsets)
+            worst_mm, worst_deg = max(worst_mm, mm_), max(worst_deg, deg)
+    assert worst_mm < 1e-3 and worst_deg < 1e-3, (worst_mm, worst_deg)
+
+
+def test_the_ik_engine_hands_the_daemon_its_reach_through_the_graph():
+    """The bundled varied log: the IK engine's frames with the graph's reach are those of the numpy
+    reach, and the graph serves every tick where all devices track."""
+    eng = IKPoseEngine()
+    assert eng.reach_settings == ReachStep(REFERENCE_OFFSETS).settings() and "reach graph" in eng.describe()
+    graph, g_frames = _replay(eng)
+    numpy_, n_frames = _replay(IKPoseEngine(reach_graph=None))
+    assert graph.reach_in_graph and not numpy_.reach_in_graph and numpy_.reach_graph_ticks == 0
+    n = len(g_frames)
+    assert n == len(n_frames) and 0.8 * n < graph.reach_graph_ticks < n  # the log's losses: numpy's
+    err = max(float(np.abs(a - b).max()) for a, b in zip(g_frames, n_frames) if a is not None)
+    assert err < 1e-4  # metres (float32 rotations on the wire)
+    assert eng.last_ms > 0
+
+
+def test_a_missing_or_foreign_reach_graph_falls_back_to_numpy_with_a_warning(tmp_path, caplog):
+    missing = tmp_path / "none.onnx"
+    with caplog.at_level(logging.WARNING):
+        eng = IKPoseEngine(reach_graph=missing)
+    assert eng.reach_settings is None and "numpy reach" in eng.describe()
+    assert "none.onnx: no reach graph there" in caplog.text
+    with pytest.raises(RuntimeError, match="no reach graph"):
+        eng.infer_reach(np.zeros((64, 6, 3)), np.zeros((64, 6, 4)), np.ones(6))
+    garbage = tmp_path / "garbage.onnx"
+    garbage.write_bytes(b"not onnx at all")
+    with pytest.raises(ReachGraphError, match="garbage.onnx: not a readable ONNX file"):
+        ReachSession(garbage)
+    model = DEFAULT_MODEL_DIR / "sparseposer_static.onnx"  # a real ONNX file, of the model's format
+    with pytest.raises(ReachGraphError, match="metadata field 'format' expected 'sparseposer-reach'"):
+        ReachSession(model)
+    assert open_reach_session(model) is None and open_reach_session(None) is None
