@@ -2,7 +2,7 @@
 
 The whole daemon runs (calibration, engine, VMC + VRChat to local UDP sinks) and every tick is
 measured: its latency (``tick_ms``) and the engine's graph alone (``graph_ms``: the onnxruntime
-``session.run``; the solve for the IK engine); once a second the CPU time (``cpu_ms_per_tick``)
+``session.run``; for the IK engine its solve and its reach graph's run); once a second the CPU time (``cpu_ms_per_tick``)
 and the resident memory. Fast by default (a tick then runs from the end of the one before,
 the loop's own bookkeeping included); ``--realtime`` paces at 60 Hz over a looped replay (a
 tick runs from its deadline's wake-up). See benchmarks/ for measured numbers.
