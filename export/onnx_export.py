@@ -37,6 +37,7 @@ from tracker_daemon.engines.reach import ReachStep
 from tracker_daemon.engines.reach_session import REACH_INPUTS, REACH_OUTPUT, reach_props
 from tracker_daemon.engines.smoothing import OPEN_CHORD
 from tracker_daemon.files.atomic import write_atomic
+from tracker_daemon.kinematics import quat
 from tracker_daemon.kinematics.skeleton import (
     N_JOINTS,
     REFERENCE_OFFSETS,
@@ -183,13 +184,10 @@ def export_reach_graph(path: str | Path = REACH_GRAPH, *, opset: int = DEFAULT_O
                        ort_optimize: bool = True) -> Path:
     """The reach step's graph alone (``tracker_daemon/engines/reach_session.py``: the IK engine's reach),
     with ``ReachStep``'s default settings; it has no weights, so it is exported without a checkpoint."""
-    rng = np.random.default_rng(0)
-    local = np.tile([1.0, 0.0, 0.0, 0.0], (N_JOINTS, 1)) + rng.normal(0.0, 0.05, (N_JOINTS, 4))
-    local /= np.linalg.norm(local, axis=-1, keepdims=True)
-    target_pos = np.asarray(REFERENCE_OFFSETS)[SPARSE_JOINTS] + rng.normal(0.0, 0.05, (6, 3))
-    target_rot = np.tile([1.0, 0.0, 0.0, 0.0], (6, 1))
-    args = tuple(torch.as_tensor(a, dtype=torch.float64)
-                 for a in (local, target_pos, target_rot, REFERENCE_OFFSETS, np.full(6, 0.5)))
+    # example inputs (any pose traces the same graph): the T-pose, its sparse joints a little off
+    target_pos = np.asarray(REFERENCE_OFFSETS)[SPARSE_JOINTS] + np.random.default_rng(0).normal(0.0, 0.05, (6, 3))
+    args = tuple(torch.as_tensor(a, dtype=torch.float64) for a in (
+        quat.identity((N_JOINTS,)), target_pos, quat.identity((6,)), REFERENCE_OFFSETS, np.full(6, 0.5)))
     settings = reach_settings()
     proto = _to_onnx(ReachGraph(**settings).eval(), args, list(REACH_INPUTS), [REACH_OUTPUT], opset)
     props = reach_props(settings, opset, f"torch {torch.__version__} dynamo exporter")

@@ -38,9 +38,7 @@ SIGN_BAND = 0.3
 def no_anchor(n_sensors: int = 6) -> np.ndarray:
     """(S, 4) the identity rotations: no anchor yet (a ``sign_ref`` of None), each sensor's current
     frame canonical (w >= 0)."""
-    ref = np.zeros((n_sensors, 4))
-    ref[:, 0] = 1.0
-    return ref
+    return quat.identity((n_sensors,))
 
 
 def anchor_signs(real: np.ndarray, ref: np.ndarray | None, band: float = SIGN_BAND) -> np.ndarray:
@@ -48,7 +46,7 @@ def anchor_signs(real: np.ndarray, ref: np.ndarray | None, band: float = SIGN_BA
     agrees with ``ref`` (S, 4), the last tick's anchor (None: the identity, so w >= 0), unless that
     puts w below ``-band``."""
     real = np.asarray(real, dtype=float)
-    ref = no_anchor(1)[0] if ref is None else np.asarray(ref, dtype=float)
+    ref = quat.identity() if ref is None else np.asarray(ref, dtype=float)
     # agreeing with ref unless that puts w below -band: the raw rotation flips where w is below -band
     # (it agrees with ref) or below +band (it does not; the graph's form, export/tick_graph.py)
     return np.where(real[..., 0] < np.sign(np.sum(real * ref, axis=-1)) * -band, -1.0, 1.0)
