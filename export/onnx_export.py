@@ -139,9 +139,9 @@ def export_model(checkpoint: str | Path | Loaded, out_dir: str | Path, *, dynami
                             phases=K).eval()
     settings = reach_settings() if reach else {}
     smoothing = bool(smoothing and reach)
-    smooth_settings = {"open_chord": OPEN_CHORD} if smoothing else {}
-    tick = TickGraph(network, ReachGraph(**settings) if reach else None,
-                     SmoothGraph(OPEN_CHORD) if smoothing else None).eval()
+    smooth = SmoothGraph(OPEN_CHORD) if smoothing else None
+    smooth_settings = smooth.settings() if smooth is not None else {}
+    tick = TickGraph(network, ReachGraph(**settings) if reach else None, smooth).eval()
     _, _, offsets = _example_inputs(cfg, batch=1)
     one = offsets[:1].contiguous()  # one skeleton: the static encoder runs once per calibration
     with torch.no_grad():

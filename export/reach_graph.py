@@ -4,9 +4,10 @@
 
 The same arithmetic as the numpy step, in float64, with its branches as selections:
 
-* head: one FK of the spine, then ``head_passes`` x 3 damped CCD turns (``between`` and the
-  slerp from identity as one power of a quaternion), each carrying the chain above its joint
-  along; the head takes the headset's rotation; the spine eases with the head's weight;
+* head: one FK of the spine, then ``head_passes`` damped Jacobi passes: the three joints' turns
+  from one pose in one step (``between`` and the slerp from identity as one power of a
+  quaternion, three rows), each bone carrying the turns below it; the head takes the headset's
+  rotation; the spine eases with the head's weight;
 * limbs, the four at once (arms first): the FK from the eased spine (a leg's "shoulder" is an
   identity joint with no offset), the arms' clavicle turn for a controller out of reach
   (``reach.shoulder_turn``: its two arccos as float32 atans), ``analytic_ik.two_bone_ik`` with the network's elbow or knee
@@ -17,8 +18,9 @@ The same arithmetic as the numpy step, in float64, with its branches as selectio
   every weight 0 the solve is skipped altogether (``torch.cond``: an ONNX If).
 
 Quaternion products are the MatMul forms of ``export/tick_graph.py`` (same-shape operands, or a
-single row against a few). What it costs is onnxruntime's per-node overhead on its ~880 tiny
-nodes (the head's CCD about half of them): about half the numpy step's time. Two traps of the
+single row against a few). What it costs is onnxruntime's per-node overhead on its ~630 tiny
+nodes (the head's Jacobi passes about 60 each; the cyclic solve before them was 128 a pass, 384 of
+845). Two traps of the
 toolchain, kept out: onnxruntime's CPU kernels have no double Atan or Acos (:func:`_atan` is
 float32), and the exporter's optimiser drops a scalar below 1e-8 added to a tensor as "x + 0"
 (such constants are (1, 1) buffers).
@@ -31,6 +33,7 @@ import torch.nn as nn
 
 from export.tick_graph import product_matrices
 from tracker_daemon.engines.reach import (
+    HEAD_SOLVE,
     JOINTS_OF_SENSOR,
     POLE_MIX,
     SHOULDER_GAIN,
@@ -103,12 +106,15 @@ class ReachGraph(nn.Module):
     """local (J, 4) the network's rotations, target_pos (6, 3) and target_rot (6, 4) float64 the
     sensors' fed joints (the root at target_pos[0]), offsets (J, 3) the user's skeleton, weight
     (6,) float64 per sensor -> local rotations (J, 4) float64 with the reach applied:
-    ``ReachStep(offsets, legs=, head_passes=, twist_share=, shoulder_turn_deg=).solve(local, target_pos[0], target_pos,
+    ``ReachStep(offsets, legs=, head_passes=, twist_share=, shoulder_turn_deg=, pole_mix=).solve(local, target_pos[0], target_pos,
     target_rot, weight)``."""
 
     def __init__(self, legs: bool = True, head_passes: int = 3, twist_share: float = 0.5,
-                 shoulder_turn_deg: float = 20.0, pole_mix: float = POLE_MIX) -> None:
+                 shoulder_turn_deg: float = 20.0, pole_mix: float = POLE_MIX, head_solve: str = HEAD_SOLVE,
+                 spine_share=SPINE_SHARE) -> None:
         super().__init__()
+        if head_solve != HEAD_SOLVE:
+            raise ValueError(f"reach graph: head_solve {head_solve!r}: only {HEAD_SOLVE!r} is built")
         self.legs, self.head_passes, self.twist_share = bool(legs), int(head_passes), float(twist_share)
         self.shoulder_most = float(np.radians(shoulder_turn_deg))
         self.pole_mix = float(pole_mix)
@@ -125,14 +131,13 @@ class ReachGraph(nn.Module):
         # scalar added or subtracted below 1e-8 as "x + 0" (onnxscript's no-op rules match with tolerance)
         self.register_buffer("straight_slack", _f64([[1e-9]]))
         # head: the spine chain's FK (offsets of Spine, Chest, Neck, Head; positions as a running sum),
-        # then the CCD's masks per step (positions: rows S, C, N, H, the target; rotations: S, C, N)
-        self.spine, self.shares = list(SPINE), list(SPINE_SHARE)
+        # then per pass the three joints' shares of their aims and the bones' running sum
+        self.spine = list(SPINE)
         spine_rows = [*SPINE, HEAD_JOINT]
         self.register_buffer("spine_rows", _long(spine_rows))
         self.register_buffer("tri4", _f64(np.tril(np.ones((4, 4)))))
-        for i in range(len(SPINE)):
-            self.register_buffer(f"pos_mask{i}", torch.tensor([[i < k < 4] for k in range(5)]))
-            self.register_buffer(f"rot_mask{i}", torch.tensor([[k >= i] for k in range(3)]))
+        self.register_buffer("tri3", _f64(np.tril(np.ones((3, 3)))))
+        self.register_buffer("spine_share", _f64(np.reshape(np.asarray(spine_share, dtype=float), (len(SPINE), 1))))
         # limbs, arms first, each as its chain from the hips (a leg's padded in front with identity
         # joints without offsets); the spine's joints read from the eased spine (rows J+1..)
         order = sorted(limbs(), key=lambda limb: limb.toes is not None)
@@ -226,8 +231,8 @@ class ReachGraph(nn.Module):
         q = torch.where(dot < (-1.0 + 1e-9) * nn_, torch.cat([torch.zeros_like(dot), ortho], dim=-1), q)
         return self.normalize(q)
 
-    def aim(self, f: torch.Tensor, share: float) -> torch.Tensor:
-        """``slerp(identity, between(a, b), share)`` for f = (a, b) (1, 6), identity where a or b is
+    def aim(self, f: torch.Tensor, share: torch.Tensor) -> torch.Tensor:
+        """``slerp(identity, between(a, b), share)`` for rows f = (a, b) (n, 6), share (n, 1); identity where a or b is
         shorter than a micrometre (the numpy step skips the turn); a turn from exactly opposite
         directions is left undone (numpy picks any axis; no spine and headset meet that)."""
         g = self.pair(f)
@@ -283,14 +288,14 @@ class ReachGraph(nn.Module):
         R = torch.cat(rot, dim=0)  # world S, C, N
         # each joint's offset turned by its parent's world rotation, summed up the chain
         steps = self.rotate(torch.cat([r0, R], dim=0), o[self.spine_rows])
-        P = torch.cat([root + torch.matmul(self.tri4, steps), tp], dim=0)  # (5, 3): S, C, N, H, the target
-        for _ in range(self.head_passes):
-            for i, share in enumerate(self.shares):
-                pivot = P[i : i + 1]
-                D = P - pivot  # the chain and the target about joint i
-                turn = self.aim(D[3:5].reshape(1, 6), share)
-                P = torch.where(getattr(self, f"pos_mask{i}"), pivot + self.rotate(turn, D), P)
-                R = self.mul(turn, R) if i == 0 else torch.where(getattr(self, f"rot_mask{i}"), self.mul(turn, R), R)
+        P = root + torch.matmul(self.tri4, steps)  # (4, 3): S, C, N, H
+        for _ in range(self.head_passes):  # Jacobi: the three aims from one pose (reach.ReachStep._head)
+            pivots = P[0:3]
+            turn = self.aim(torch.cat([P[3:4] - pivots, tp - pivots], dim=-1), self.spine_share)  # (3, 4)
+            t01 = self.mul(turn[0:1], turn[1:2])
+            below = torch.cat([turn[0:1], t01, self.mul(t01, turn[2:3])], dim=0)  # each bone's turns below it
+            P = torch.cat([P[0:1], P[0:1] + torch.matmul(self.tri3, self.rotate(below, P[1:4] - pivots))], dim=0)
+            R = self.mul(below, R)
         parents = torch.cat([r0, R], dim=0)  # Hips, S, C, N
         children = torch.cat([R, tq], dim=0)  # S, C, N, the headset's joint
         return self.normalize(self.mul(parents, children, sa="sa_conj"))

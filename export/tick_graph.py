@@ -35,7 +35,8 @@ import torch.nn as nn
 from export.graphs import RealtimeGraph
 from model.kinematics import quat as tquat
 from tracker_daemon.engines.shift_ensemble import SIGN_BAND
-from tracker_daemon.kinematics.skeleton import PARENTS
+from tracker_daemon.engines.smoothing import ROOT_OPEN_CHORD, ROOT_POWER
+from tracker_daemon.kinematics.skeleton import N_JOINTS, PARENTS
 
 
 def _f64(x) -> torch.Tensor:
@@ -224,17 +225,28 @@ class BlendBack(nn.Module):
 
 class SmoothGraph(nn.Module):
     """``smoothing.smooth`` in float32: local (J, 4), prev (J, 4), alpha_min (1,) -> (J, 4); an
-    alpha_min of 1 or more passes ``local`` through bit for bit (smoothing off, the first tick)."""
+    alpha_min of 1 or more passes ``local`` through bit for bit (smoothing off, the first tick). The
+    root's (row 0) min alpha is ``alpha_min ** root_power``, its open chord ``root_open_chord``."""
 
-    def __init__(self, open_chord: float) -> None:
+    def __init__(self, open_chord: float, root_power: float = ROOT_POWER, root_open_chord: float = ROOT_OPEN_CHORD,
+                 n_joints: int = N_JOINTS) -> None:
         super().__init__()
-        self.open_chord = float(open_chord)
+        self.open_chord, self.root_power, self.root_open_chord = float(open_chord), float(root_power), \
+            float(root_open_chord)
+        power, chord = np.ones((n_joints, 1)), np.full((n_joints, 1), self.open_chord)
+        power[0], chord[0] = self.root_power, self.root_open_chord
+        self.register_buffer("power", torch.tensor(power, dtype=torch.float32))
+        self.register_buffer("inv_chord", torch.tensor(1.0 / chord, dtype=torch.float32))
+
+    def settings(self) -> dict:
+        """The metadata's ``smoothing``."""
+        return {"open_chord": self.open_chord, "root_power": self.root_power, "root_open_chord": self.root_open_chord}
 
     def forward(self, local: torch.Tensor, prev: torch.Tensor, alpha_min: torch.Tensor) -> torch.Tensor:
         q = torch.where(torch.sum(local * prev, dim=-1, keepdim=True) < 0.0, -local, local)  # prev's hemisphere
         chord = torch.linalg.vector_norm(q - prev, dim=-1, keepdim=True)
-        alpha = torch.maximum(torch.clamp_max(alpha_min + (1.0 - alpha_min) * (chord / self.open_chord), 1.0),
-                              alpha_min)
+        a = torch.pow(alpha_min, self.power)  # (J, 1): the root's own
+        alpha = torch.maximum(torch.clamp_max(a + (1.0 - a) * (chord * self.inv_chord), 1.0), a)
         out = prev + alpha * (q - prev)
         out = out / torch.clamp_min(torch.linalg.vector_norm(out, dim=-1, keepdim=True), 1e-12)
         return torch.where(alpha_min >= 1.0, local, out)

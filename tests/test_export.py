@@ -282,8 +282,9 @@ def test_files_pass_the_checker_and_are_self_contained(onnx_model):
     rt, net = onnx.load(str(d / mm.REALTIME_FILE)), onnx.load(str(d / mm.BATCH_FILE))
     reach = bool(read_metadata(d / mm.REALTIME_FILE).reach)
     assert len(net.graph.node) < 250  # a compact network: the IK is vectorised, not unrolled per joint
-    # the tick's math around it: few nodes; the reach step (an If: its head CCD unrolled, 3 passes x 3 joints): < 850
-    assert _count_nodes(rt.graph) < len(net.graph.node) + 120 + (850 if reach else 0)
+    # the tick's math around it: few nodes; the reach step (an If: the head's 3 Jacobi passes unrolled, 3 joints
+    # a pass in one step; 850 with the cyclic solve's 3 x 3 steps): < 645 (the tick graph 941 nodes, 21 Dec 2026)
+    assert _count_nodes(rt.graph) < len(net.graph.node) + 120 + (645 if reach else 0)
     assert reach == any(n.op_type == "If" for n in rt.graph.node)  # every weight 0: the solve skipped
     assert [i.name for i in rt.graph.input][:3] == [mm.IN_WINDOW_POS, mm.IN_WINDOW_ROT, mm.IN_OFFSETS]
     assert [o.name for o in rt.graph.output] == [*(mm.REACH_TICK_OUTPUTS if reach else mm.TICK_OUTPUTS), mm.OUT_SIGN_ANCHOR]

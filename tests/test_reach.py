@@ -161,8 +161,8 @@ def test_apply_is_the_weights_update_then_the_solve():
         np.testing.assert_array_equal(w, a.weight)
         np.testing.assert_array_equal(b.solve(net, ROOT, tp, tq, w), want)
     assert b.solve(net, ROOT, tp, tq, np.zeros(6)) is net  # nothing to do: the network's pose itself
-    assert a.settings() == {"legs": True, "head_passes": 3, "twist_share": 0.5, "shoulder_turn_deg": 20.0,
-                            "pole_mix": 0.05}
+    assert a.settings() == {"legs": True, "head_passes": 3, "head_solve": "jacobi", "spine_share": [0.4, 0.3, 0.2],
+                            "twist_share": 0.5, "shoulder_turn_deg": 20.0, "pole_mix": 0.05}
 
 
 def test_the_forearm_never_turns_over_as_the_controller_rolls_through_a_half_turn():

@@ -119,7 +119,7 @@ def test_out_of_reach_and_degenerate_targets_agree_with_numpy(reach_session):
     far[3] += np.array([0.0, 0.5, 0.3])  # the headset out of the spine's reach
     on_joints = tp.copy()
     on_joints[5] = pos[J["RightUpperArm"]]  # the controller on the shoulder: no direction to reach in
-    on_joints[3] = pos[J["Chest"]]  # the headset's joint on the chest joint: that CCD turn has no aim
+    on_joints[3] = pos[J["Chest"]]  # the headset's joint on the chest joint: the chest's turn has no aim
     # a controller a centimetre beyond the arm's reach, across the clavicle: the shoulder turns (the
     # headset on the network's own head, so that the spine and the shoulders stay where they are)
     edge, edge_rot = tp.copy(), tq.copy()

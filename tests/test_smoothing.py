@@ -14,7 +14,13 @@ from export.tick_graph import SmoothGraph
 from tracker_daemon.app.config import ConfigError, DaemonConfig
 from tracker_daemon.engines import metadata as mm
 from tracker_daemon.engines.onnx_engine import OnnxPoseEngine, session_options
-from tracker_daemon.engines.smoothing import OPEN_CHORD, min_alpha, smooth
+from tracker_daemon.engines.smoothing import (
+    OPEN_CHORD,
+    ROOT_OPEN_CHORD,
+    ROOT_POWER,
+    min_alpha,
+    smooth,
+)
 from tracker_daemon.kinematics import quat
 from tracker_daemon.kinematics.skeleton import N_JOINTS, SPARSE_JOINTS
 from tracker_daemon.motion.resample import resample
@@ -37,11 +43,28 @@ def test_a_still_joint_moves_min_alpha_of_the_way_and_a_fast_one_is_not_filtered
     slow = _near(prev, 0.2, 1)  # chords ~0.003: alpha ~ 0.53
     out = smooth(prev, slow, 0.5)
     frac = np.linalg.norm(out - prev, axis=1) / np.linalg.norm(slow - prev, axis=1)
-    assert np.all((frac > 0.49) & (frac < 0.6))
+    assert np.all((frac[1:] > 0.49) & (frac[1:] < 0.6))
+    assert 0.24 < frac[0] < 0.3  # the hips: min alpha 0.5 ** ROOT_POWER, opening at ROOT_OPEN_CHORD
     fast = _near(prev, 30.0, 2)  # chords far above OPEN_CHORD: the network's own rotation
     got = smooth(prev, fast, 0.5)
     np.testing.assert_allclose(np.abs(np.sum(got * fast, axis=1)), 1.0, atol=1e-12)
     np.testing.assert_allclose(np.linalg.norm(out, axis=1), 1.0, atol=1e-12)
+
+
+def test_the_hips_open_at_their_own_chord_and_stay_off_when_off():
+    prev = _poses(9)
+    q = np.array(prev)
+    # a chord of 0.075: the other joints pass unfiltered from OPEN_CHORD, the hips only from ROOT_OPEN_CHORD
+    turn = quat.from_axis_angle(np.array([0.0, 1.0, 0.0]), 4.0 * np.arcsin(0.075 / 2.0))
+    q = quat.mul(turn, q)
+    chord = np.linalg.norm(q - prev, axis=1)
+    np.testing.assert_allclose(chord, 0.075, rtol=1e-6)
+    out = smooth(prev, q, 0.5)
+    np.testing.assert_allclose(out[1:], q[1:], atol=1e-12)
+    alpha = 0.25 + 0.75 * 0.075 / ROOT_OPEN_CHORD
+    want = quat.normalize(prev[0] + alpha * (q[0] - prev[0]))
+    np.testing.assert_allclose(out[0], want, atol=1e-12)
+    np.testing.assert_array_equal(smooth(prev, q, 1.0), q)  # off is off for the hips too (1 ** power)
 
 
 def test_the_other_hemisphere_is_the_same_rotation():
@@ -94,7 +117,8 @@ def _walk_windows(walk_file, every: int = 7, n: int = 12):
 
 def test_the_engine_filters_from_its_last_output_and_starts_afresh(onnx_model, walk_file):
     eng, raw = OnnxPoseEngine(onnx_model["dir"]), OnnxPoseEngine(onnx_model["dir"], smoothing=0.0)
-    assert eng.smoothing_settings == {"open_chord": OPEN_CHORD} and "smoothing 0.5" in eng.describe()
+    assert eng.smoothing_settings == {"open_chord": OPEN_CHORD, "root_power": ROOT_POWER,
+                                      "root_open_chord": ROOT_OPEN_CHORD} and "smoothing 0.5" in eng.describe()
     offsets, windows = _walk_windows(walk_file, every=1)  # consecutive ticks
     eng.set_skeleton(offsets)
     raw.set_skeleton(offsets)

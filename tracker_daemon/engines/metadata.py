@@ -23,7 +23,8 @@ Three graphs make one model (see ``benchmarks/inference.md``):
   ``reach_weight`` (6,) float64, the per-sensor easing weights (0: the network's pose), and one
   more output, ``network_local_rotations`` (J, 4), the rotations before the reach;
   ``local_rotations`` is then the reached pose.
-  With the pose smoothing in the graph too (metadata ``smoothing``: ``{"open_chord": c}``,
+  With the pose smoothing in the graph too (metadata ``smoothing``: ``{"open_chord": c}``, and from
+  21 Dec 2026 the hips' ``root_power`` and ``root_open_chord`` (absent: 1 and ``open_chord``),
   ``tracker_daemon/engines/smoothing.py``; only beside the reach), two more inputs:
   ``smooth_prev`` (J, 4) float32, the filter's last output (its ``network_local_rotations``), and
   ``smooth_alpha_min`` (1,) float32 (1: off, the network's pose as it is); the network's rotations
@@ -98,7 +99,7 @@ REACH_SETTINGS = ("legs", "head_passes", "twist_share")  # the keys of metadata 
 # with the pose smoothing in the tick graph (metadata ``smoothing``)
 IN_SMOOTH_PREV = "smooth_prev"
 IN_SMOOTH_ALPHA = "smooth_alpha_min"
-SMOOTHING_SETTINGS = ("open_chord",)  # the keys of metadata ``smoothing``
+SMOOTHING_SETTINGS = ("open_chord",)  # the keys of metadata ``smoothing`` (and, from 21 Dec 2026, root_power, root_open_chord)
 # with the sign anchor in the tick graph (metadata ``sign_band``)
 IN_SIGN_REF = "sign_ref"
 OUT_SIGN_ANCHOR = "sign_anchor"
@@ -280,9 +281,13 @@ class ModelMetadata:
             if missing:
                 raise bad("smoothing", f"the settings {', '.join(SMOOTHING_SETTINGS)}",
                           f"{self.smoothing} (no {missing[0]})")
-            chord = self.smoothing["open_chord"]
-            if not isinstance(chord, (int, float)) or not 0.0 < float(chord) <= 2.0:
-                raise bad("smoothing", "open_chord in (0, 2]", repr(chord))
+            for key in ("open_chord", "root_open_chord"):  # the hips' own: files from 21 Dec 2026 on
+                chord = self.smoothing.get(key, 1.0)
+                if not isinstance(chord, (int, float)) or not 0.0 < float(chord) <= 2.0:
+                    raise bad("smoothing", f"{key} in (0, 2]", repr(chord))
+            power = self.smoothing.get("root_power", 1.0)
+            if not isinstance(power, (int, float)) or not 0.0 < float(power) <= 10.0:
+                raise bad("smoothing", "root_power in (0, 10]", repr(power))
         if self.sign_band:
             if self.graph != GRAPH_REALTIME:
                 raise bad("sign_band", "0 (only the tick graph holds its sign convention)", self.sign_band)

@@ -24,9 +24,12 @@ solves the last few centimetres analytically and touches nothing else:
   just enough for the arm to reach (a closed form: the law of cosines in the shoulder, arm and
   target triangle), at most ``shoulder_turn_deg`` (20 by default); nothing changes while the target
   is within the arm's reach;
-- **head**: a few damped passes of cyclic coordinate descent over spine, chest and neck aim the
-  head at the headset's joint, then the head takes the headset's rotation. It runs first, so
-  the arms are solved from where the shoulders end up.
+- **head**: a few damped passes over spine, chest and neck aim the head at the headset's joint,
+  then the head takes the headset's rotation. Each pass measures the three joints' aims from one
+  pose and turns each by its share (``SPINE_SHARE``), the neck first, so each turns about the
+  pivot it was measured at (Jacobi rather than cyclic coordinate descent: one step for the three
+  joints, a third of the graph's nodes; on tuning logs the same head and 1 % less joint error).
+  It runs first, so the arms are solved from where the shoulders end up.
 
 A limb whose device is not tracking (held, lost, fading back) is left to the network, and the
 step eases in and out over ``ease_frames`` frames when that changes, so it never adds a jump.
@@ -53,7 +56,10 @@ J = JOINT_INDEX
 _DOWN = np.array([0.0, -1.0, 0.0])
 _FWD = np.array([0.0, 0.0, 1.0])
 SPINE = (J["Spine"], J["Chest"], J["Neck"])
-SPINE_SHARE = (0.25, 0.35, 0.5)  # of the remaining aim each takes, per pass (damped: no whip)
+# of its aim each takes, per pass (damped: the three turn at once, and a shared aim would overshoot); more
+# on the lower spine: chosen on tuning logs of training styles (benchmarks/e2e.md, 21 Dec, fifth session)
+SPINE_SHARE = (0.4, 0.3, 0.2)
+HEAD_SOLVE = "jacobi"  # in the settings: a graph exported with the cyclic solve (before 21 Dec) has none
 # the shoulder turns until the arm reaches at this much of its length: a straight arm has no elbow to keep
 # the network's swivel with, and two_bone_ik solves it bent by a fraction of a millimetre
 SHOULDER_REACH = 0.9995
@@ -103,7 +109,7 @@ class ReachStep:
     offsets: np.ndarray  # (J, 3) the calibrated user's skeleton
     ease_frames: int = 10
     legs: bool = True  # also the legs (False: arms and head only)
-    head_passes: int = 3  # damped CCD passes over the spine (more: closer, and dearer)
+    head_passes: int = 3  # damped Jacobi passes over the spine (more: closer, and dearer)
     twist_share: float = 0.5  # of the hand's twist about the forearm, the forearm's part (0: all at the wrist)
     shoulder_turn_deg: float = 20.0  # the most a clavicle turns for a controller out of the arm's reach (0: never)
     # metres of the IK baseline's elbow direction added to the network's elbow as the arm's pole: where the
@@ -117,7 +123,8 @@ class ReachStep:
 
     def settings(self) -> dict:
         """What the solve depends on besides the skeleton (an engine's graph must solve with the same)."""
-        return {"legs": bool(self.legs), "head_passes": int(self.head_passes), "twist_share": float(self.twist_share),
+        return {"legs": bool(self.legs), "head_passes": int(self.head_passes), "head_solve": HEAD_SOLVE,
+                "spine_share": [float(x) for x in SPINE_SHARE], "twist_share": float(self.twist_share),
                 "shoulder_turn_deg": float(self.shoulder_turn_deg), "pole_mix": float(self.pole_mix)}
 
     @property
@@ -163,28 +170,27 @@ class ReachStep:
         return solved
 
     def _head(self, local: np.ndarray, root: np.ndarray, tp: np.ndarray, tq: np.ndarray) -> None:
-        # One FK; each turn of a spine joint then carries the chain above it along (rotate about
-        # the joint), so the passes cost a few small products, not a body's FK each.
+        # One FK of the spine; then per pass the three aims from the same pose, applied from the neck
+        # down: the neck's turn moves only the head, the chest's the neck and head, so each joint still
+        # turns about where its aim was measured, and the bones above it carry all the turns below.
         pos, rot = forward_kinematics_frame(local, root, self.offsets)
-        chain = (*SPINE, J["Head"])
-        cp = {j: pos[j].copy() for j in chain}
-        cr = {j: rot[j].copy() for j in chain}
-        identity = np.array([1.0, 0.0, 0.0, 0.0])
+        p = pos[list((*SPINE, J["Head"]))]  # (4, 3) Spine, Chest, Neck, Head
+        r = rot[list(SPINE)]  # (3, 4) their world rotations
+        share = np.asarray(SPINE_SHARE, dtype=float)
         for _ in range(self.head_passes):
-            for i, (j, share) in enumerate(zip(SPINE, SPINE_SHARE)):
-                a, b = cp[J["Head"]] - cp[j], tp - cp[j]
-                if np.dot(a, a) < 1e-12 or np.dot(b, b) < 1e-12:
-                    continue
-                turn = quat.slerp(identity, quat.between(a, b), share)
-                for k in chain[i:]:  # the joint and everything above it on the chain
-                    if k != j:
-                        cp[k] = cp[j] + quat.rotate(turn, cp[k] - cp[j])
-                    cr[k] = quat.mul(turn, cr[k])
+            a, b = p[3] - p[:3], tp - p[:3]
+            ok = (np.einsum("ij,ij->i", a, a) >= 1e-12) & (np.einsum("ij,ij->i", b, b) >= 1e-12)
+            turn = quat.identity((3,))
+            if ok.any():
+                turn[ok] = quat.slerp(turn[ok], quat.between(a[ok], b[ok]), share[ok])
+            below = np.array([turn[0], quat.mul(turn[0], turn[1]), quat.mul(quat.mul(turn[0], turn[1]), turn[2])])
+            p = np.concatenate([p[:1], p[:1] + np.cumsum(quat.rotate(below, np.diff(p, axis=0)), axis=0)])
+            r = quat.mul(below, r)
         parent = rot[J["Hips"]]
-        for j in SPINE:  # a world turn about the joint: L = G_parent^-1 G
-            local[j] = quat.normalize(quat.mul(quat.conj(parent), cr[j]))
-            parent = cr[j]
-        local[J["Head"]] = quat.normalize(quat.mul(quat.conj(cr[J["Neck"]]), tq))
+        for j, g in zip(SPINE, r):  # a world turn about the joint: L = G_parent^-1 G
+            local[j] = quat.normalize(quat.mul(quat.conj(parent), g))
+            parent = g
+        local[J["Head"]] = quat.normalize(quat.mul(quat.conj(r[2]), tq))
 
     def _limb(self, local: np.ndarray, pos: np.ndarray, rot: np.ndarray, limb: Limb, tp: np.ndarray,
               tq: np.ndarray) -> None:
