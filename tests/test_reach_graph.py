@@ -4,6 +4,8 @@ graph carries it with its weights; the daemon hands it the solve and keeps the n
 must (an engine without it, a file without it, the ticks where the tracking state steadies a limb)."""
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import onnx
 import pytest
@@ -262,7 +264,7 @@ def test_the_daemon_hands_the_reach_to_the_graph_and_keeps_numpy_where_a_limb_is
     assert not off.reach_in_graph and off.reach_graph_ticks == 0 and off.reach is None
 
 
-def test_engines_without_the_reach_in_their_graph_keep_the_numpy_solve(reach_model):
+def test_engines_without_the_reach_in_their_graph_keep_the_numpy_solve(reach_model, caplog):
     d, frames = _replay(IKPoseEngine(reach_graph=None))  # (with the shipped one: tests/test_reach_session.py)
     assert not d.reach_in_graph and d.reach_graph_ticks == 0 and d.reach is not None
     assert sum(f is not None for f in frames) > 100
@@ -270,12 +272,21 @@ def test_engines_without_the_reach_in_their_graph_keep_the_numpy_solve(reach_mod
     out, _ = reach_model
     eng = OnnxPoseEngine(out)
     eng.reach_settings = {**eng.reach_settings, "head_passes": 2}
-    d, _ = _replay(eng)
+    with caplog.at_level(logging.WARNING, logger="tracker_daemon.daemon"):
+        d, _ = _replay(eng)
     assert not d.reach_in_graph and d.reach_graph_ticks == 0
-    # a file exported before the shoulder turn (its settings without it): read, and solved in numpy
-    eng.reach_settings = {k: v for k, v in ReachStep(REFERENCE_OFFSETS).settings().items() if k != "shoulder_turn_deg"}
-    d, _ = _replay(eng)
-    assert not d.reach_in_graph and d.reach_graph_ticks == 0
+    said = [r.getMessage() for r in caplog.records if "reach step has" in r.getMessage()]
+    assert len(said) == 1 and said[0].startswith(f"{eng.path}: its graph's reach step has head_passes 2, this "
+                                                 "version's 3;") and "re-export it" in said[0]
+    # a file exported before the head's Jacobi solve or the shoulder turn (its settings without them): read,
+    # and solved in numpy
+    for old in ("head_solve", "shoulder_turn_deg"):
+        eng.reach_settings = {k: v for k, v in ReachStep(REFERENCE_OFFSETS).settings().items() if k != old}
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="tracker_daemon.daemon"):
+            d, _ = _replay(eng)
+        assert not d.reach_in_graph and d.reach_graph_ticks == 0
+        assert any(f"has {old} None" in r.getMessage() for r in caplog.records)
 
 
 def test_metadata_reach_field(reach_model):

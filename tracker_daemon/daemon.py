@@ -178,6 +178,7 @@ class Daemon:
         # (one session.run a tick); any other runs the numpy solve after it.
         self.reach_in_graph = self.reach is not None and getattr(self.engine, "reach_settings", None) == \
             self.reach.settings()
+        self._check_reach_graph()
         self.reach_graph_ticks = 0  # ticks sent with the graph's reach (the others: numpy's, or none)
         self.ring.reset()
         self._last_good = None
@@ -277,6 +278,19 @@ class Daemon:
         if self.on_tick is not None:
             self.on_tick(res)
         return res
+
+    def _check_reach_graph(self) -> None:
+        """A graph that solves the reach with other settings (exported before the reach step changed) is
+        not handed the solve: the numpy step runs after it, the same body at a dearer tick. Say so, once."""
+        graph = getattr(self.engine, "reach_settings", None)
+        if self.reach is None or graph is None or self.reach_in_graph:
+            return
+        want = self.reach.settings()
+        key = next(k for k in sorted(set(graph) | set(want)) if graph.get(k) != want.get(k))
+        where = getattr(self.engine, "path", None) or getattr(self.engine, "reach_path", None) or "the engine"
+        self._report_bad("reach_settings", f"{where}: its graph's reach step has {key} {graph.get(key)!r}, this "
+                         f"version's {want.get(key)!r}; the reach runs in numpy after it instead (the same body, a "
+                         f"dearer tick): re-export it (sparseposer-export; the IK engine's: --reach-graph)")
 
     def _report_bad(self, key: str, msg: str) -> None:
         if key not in self._bad_reported:

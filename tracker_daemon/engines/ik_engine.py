@@ -38,6 +38,7 @@ class IKPoseEngine:
         self._reach = open_reach_session(reach_graph)
         # None: the daemon runs the reach step after it, in numpy (engines/base.py)
         self.reach_settings = self._reach.settings if self._reach is not None else None
+        self.reach_path = self._reach.path if self._reach is not None else None
         if offsets is not None:
             self.set_skeleton(offsets)
 
