@@ -183,7 +183,8 @@ class ReachStep:
             turn = quat.identity((3,))
             if ok.any():
                 turn[ok] = quat.slerp(turn[ok], quat.between(a[ok], b[ok]), share[ok])
-            below = np.array([turn[0], quat.mul(turn[0], turn[1]), quat.mul(quat.mul(turn[0], turn[1]), turn[2])])
+            t01 = quat.mul(turn[0], turn[1])
+            below = np.array([turn[0], t01, quat.mul(t01, turn[2])])  # each bone's turns below it
             p = np.concatenate([p[:1], p[:1] + np.cumsum(quat.rotate(below, np.diff(p, axis=0)), axis=0)])
             r = quat.mul(below, r)
         parent = rot[J["Hips"]]
