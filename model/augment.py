@@ -1,7 +1,8 @@
-"""Augmentations of training windows (numpy): mirroring, body size, time warp, sensor noise.
+"""Augmentations of training windows (numpy): mirroring, body size, posture, time warp, sensor noise.
 
 ``model/data.py``'s ``WindowSampler`` applies them per window; ``Augment`` says which.
-Mirroring, body size and heading change the motion the network sees; time warp plays it
+Mirroring, body size, posture (a bend of the spine held over the window) and heading change
+the motion the network sees; time warp plays it
 faster or slower; the noise (and the simulated tracking loss in the sampler) perturb only
 the sparse input, never the ground truth it is trained towards.
 """
@@ -31,12 +32,14 @@ class Augment:
     noise_rot_deg: float = 0.0
     noise_bias_cm: float = 0.0  # per window and sensor, sd
     noise_bias_deg: float = 0.0
+    posture_deg: float = 0.0  # spine and chest bent by a rotation held over the window (sd, deg); 0 = off
 
     @classmethod
     def from_config(cls, cfg) -> "Augment":
         """The training augmentation a ``ModelConfig`` asks for."""
         return cls(dropout_prob=cfg.dropout_prob, time_warp=cfg.time_warp, noise_pos_cm=cfg.noise_pos_cm,
-                   noise_rot_deg=cfg.noise_rot_deg, noise_bias_cm=cfg.noise_bias_cm, noise_bias_deg=cfg.noise_bias_deg)
+                   noise_rot_deg=cfg.noise_rot_deg, noise_bias_cm=cfg.noise_bias_cm, noise_bias_deg=cfg.noise_bias_deg,
+                   posture_deg=cfg.posture_deg)
 
     @property
     def noisy(self) -> bool:
@@ -94,6 +97,24 @@ def scale_body(
             out[JOINT_INDEX[n]] *= f
     root_scale = -out[_LEG, 1].sum() / max(-offsets[_LEG, 1].sum(), 1e-6)
     return out, float(root_scale)
+
+
+# --------------------------------------------------------------------------- posture
+
+POSTURE_JOINTS = tuple(JOINT_INDEX[n] for n in ("Spine", "Chest"))
+# per axis of the parent's frame (x lateral: a bend forward or back; y: a twist; z: a lean to the side)
+POSTURE_AXES = np.array([1.0, 0.3, 0.5])
+
+
+def bend_posture(rot: np.ndarray, rng: np.random.Generator, sd_deg: float) -> np.ndarray:
+    """Local rotations (T, J, 4) with the spine and the chest each turned, in its parent's frame, by
+    one random rotation held over the window: a stooped, upright or leaning version of the same
+    motion (the feet, hips and limbs' own rotations unchanged; the sensors follow through the FK)."""
+    out = rot.copy()
+    for j in POSTURE_JOINTS:
+        rv = rng.normal(0.0, np.radians(sd_deg), 3) * POSTURE_AXES
+        out[:, j] = quat.mul(quat.from_rotvec(rv), rot[:, j]).astype(rot.dtype)
+    return out
 
 
 # --------------------------------------------------------------------------- time warp

@@ -46,6 +46,7 @@ class ModelConfig:
     noise_rot_deg: float = 0.5  # the same on its rotations (sd of the rotation angle per axis, deg)
     noise_bias_cm: float = 0.0  # one offset per window and sensor (a calibration error; sd, cm)
     noise_bias_deg: float = 0.0  # the same for rotations (deg)
+    posture_deg: float = 0.0  # the spine and chest bent per window (sd, deg; model/augment.py bend_posture)
     # Temporal consistency (ours, not the paper's): each sample is K consecutive real-time windows
     # (ending at t-K+1 .. t); the jerk and velocity of their last frames, the frames the daemon
     # shows, are matched to the ground truth's. 1 = off (the paper's training).

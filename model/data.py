@@ -3,7 +3,7 @@
 Pipeline: ``list_bvh_files`` -> ``model.split.make_split`` (whole styles held out, or
 random by file name) -> ``load_motions`` (retarget + resample, cached) -> ``WindowSampler``
 (balanced over dataset x content x style; the augmentations of ``model/augment.py``:
-mirroring, body size, heading, time warp, sensor noise; simulated tracking loss) ->
+mirroring, body size, posture, heading, time warp, sensor noise; simulated tracking loss) ->
 batches of the paper's representation (root-space dual quaternions Q, displacement D,
 offsets S).
 Numpy only, so the runtime could use it too; torch enters in ``model/trainer.py``.
@@ -27,6 +27,7 @@ from model.augment import (  # noqa: F401 (the augmentations, re-exported)
     SEGMENTS,
     Augment,
     add_sensor_noise,
+    bend_posture,
     mirror_motion,
     mirror_rotations,
     random_speed,
@@ -244,6 +245,8 @@ class WindowSampler:
             o = self.offsets[i].copy()
             if aug.mirror and self.rng.random() < 0.5:
                 r, p, o = mirror_rotations(r), p * _MIRROR_V, o[MIRROR] * _MIRROR_V
+            if aug.posture_deg > 0:
+                r = bend_posture(r, self.rng, aug.posture_deg)
             if aug.scale:
                 o, rs = scale_body(o, self.rng)
                 p = p * rs

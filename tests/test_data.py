@@ -188,3 +188,30 @@ def test_sensor_noise_perturbs_the_input_not_the_target(walk_file):
     assert per_window == pytest.approx(1.0, rel=0.1)
     ang = np.degrees(quat.angle(rot.astype(float)))
     assert np.sqrt((ang**2).mean() / 3) == pytest.approx(2.0, rel=0.05)
+
+
+def test_posture_bends_the_spine_the_same_over_the_window(walk_file):
+    from tracker_daemon.kinematics import quat
+
+    m = load_motions([walk_file], cache_dir=None)
+    clean = WindowSampler(m, augment=Augment(False, False, False, 0.0), seed=0)
+    bent = WindowSampler(m, augment=Augment(False, False, False, 0.0, posture_deg=10.0), seed=0)
+    idx = np.arange(0, len(clean), 3)
+    a, b = clean.batch(0, idx), bent.batch(0, idx)
+    la, lb = a["local_rot"].astype(float), b["local_rot"].astype(float)
+    spine, chest = JOINT_INDEX["Spine"], JOINT_INDEX["Chest"]
+    others = [j for j in range(N_JOINTS) if j not in (spine, chest)]
+    np.testing.assert_allclose(la[:, :, others], lb[:, :, others], atol=1e-6)  # limbs, neck, head as they were
+    for j in (spine, chest):
+        turn = quat.mul(lb[:, :, j], quat.conj(la[:, :, j]))  # the pre-multiplied bend, per frame
+        turn *= np.sign(turn[..., :1])
+        np.testing.assert_allclose(turn, np.broadcast_to(turn[:, :1], turn.shape), atol=1e-5)  # held over the window
+        deg = np.degrees(quat.angle(turn[:, 0]))
+        assert 3.0 < np.median(deg) < 20.0  # about sd * sqrt(sum(axes^2)) ~ 11 deg
+    # the hips and feet stay, the head moves with the bend; the target is the bent body itself
+    wa, wb = a["world_pos"], b["world_pos"]
+    for n in ("Hips", "LeftFoot", "RightToes"):
+        np.testing.assert_allclose(wa[:, :, JOINT_INDEX[n]], wb[:, :, JOINT_INDEX[n]], atol=1e-5)
+    head_moved = np.linalg.norm(wa[:, :, JOINT_INDEX["Head"]] - wb[:, :, JOINT_INDEX["Head"]], axis=-1)
+    assert np.median(head_moved) > 0.03
+    assert not np.allclose(a["q"], b["q"]) and not np.allclose(a["q_sparse"], b["q_sparse"])
