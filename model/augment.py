@@ -1,8 +1,8 @@
 """Augmentations of training windows (numpy): mirroring, body size, posture, time warp, sensor noise.
 
 ``model/data.py``'s ``WindowSampler`` applies them per window; ``Augment`` says which.
-Mirroring, body size, posture (a bend of the spine held over the window) and heading change
-the motion the network sees; time warp plays it
+Mirroring, body size, posture (a bend of the spine, the neck or the knees held over the window)
+and heading change the motion the network sees; time warp plays it
 faster or slower; the noise (and the simulated tracking loss in the sampler) perturb only
 the sparse input, never the ground truth it is trained towards.
 """
@@ -33,13 +33,16 @@ class Augment:
     noise_bias_cm: float = 0.0  # per window and sensor, sd
     noise_bias_deg: float = 0.0
     posture_deg: float = 0.0  # spine and chest bent by a rotation held over the window (sd, deg); 0 = off
+    posture_neck_deg: float = 0.0  # the neck bent the same way, the head turned half back (sd, deg)
+    posture_knee_deg: float = 0.0  # both knees bent, the hips lowered to keep the feet (half-normal sd, deg)
 
     @classmethod
     def from_config(cls, cfg) -> "Augment":
         """The training augmentation a ``ModelConfig`` asks for."""
         return cls(dropout_prob=cfg.dropout_prob, time_warp=cfg.time_warp, noise_pos_cm=cfg.noise_pos_cm,
                    noise_rot_deg=cfg.noise_rot_deg, noise_bias_cm=cfg.noise_bias_cm, noise_bias_deg=cfg.noise_bias_deg,
-                   posture_deg=cfg.posture_deg)
+                   posture_deg=cfg.posture_deg, posture_neck_deg=cfg.posture_neck_deg,
+                   posture_knee_deg=cfg.posture_knee_deg)
 
     @property
     def noisy(self) -> bool:
@@ -115,6 +118,51 @@ def bend_posture(rot: np.ndarray, rng: np.random.Generator, sd_deg: float) -> np
         rv = rng.normal(0.0, np.radians(sd_deg), 3) * POSTURE_AXES
         out[:, j] = quat.mul(quat.from_rotvec(rv), rot[:, j]).astype(rot.dtype)
     return out
+
+
+def bend_neck(rot: np.ndarray, rng: np.random.Generator, sd_deg: float) -> np.ndarray:
+    """Local rotations (B, T, J, 4) with each window's neck turned by one random rotation held over
+    the window and the head turned half of it back: a forward or upright head, still looking ahead."""
+    out = rot.copy()
+    rv = rng.normal(0.0, np.radians(sd_deg), (len(rot), 1, 3)) * POSTURE_AXES
+    neck, head = JOINT_INDEX["Neck"], JOINT_INDEX["Head"]
+    out[:, :, neck] = quat.mul(quat.from_rotvec(rv), rot[:, :, neck])
+    out[:, :, head] = quat.mul(quat.from_rotvec(-0.5 * rv), rot[:, :, head])
+    return out.astype(rot.dtype)
+
+
+_KNEE_CHAINS = tuple(tuple(JOINT_INDEX[side + n] for n in ("UpperLeg", "LowerLeg", "Foot", "Toes"))
+                     for side in ("Left", "Right"))
+
+
+def _toe_heights(rot: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Each leg's toe height above the hips (B, T, 2), from the leg chains alone."""
+    heights = []
+    for chain in _KNEE_CHAINS:
+        g, pos = rot[:, :, 0], 0.0
+        for j in chain:
+            pos = pos + quat.rotate(g, offsets[:, None, j])
+            g = quat.mul(g, rot[:, :, j])
+        heights.append(pos[..., 1])
+    return np.stack(heights, axis=-1)
+
+
+def bend_knees(rot: np.ndarray, root: np.ndarray, offsets: np.ndarray, rng: np.random.Generator,
+               sd_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Local rotations (B, T, J, 4) and root positions (B, T, 3) of a crouched version of each
+    window: both knees bent by one angle held over the window (half-normal, sd ``sd_deg``), the thigh
+    forward and the foot back by half of it (the shin and the foot keep their lean), and the hips
+    lowered frame by frame by the feet's mean rise, so that the feet stay where they were."""
+    out = rot.copy()
+    angle = np.abs(rng.normal(0.0, np.radians(sd_deg), (len(rot), 1)))
+    for chain in _KNEE_CHAINS:
+        for j, k in zip(chain[:3], (-0.5, 1.0, -0.5)):
+            turn = quat.from_axis_angle(np.array([1.0, 0.0, 0.0]), k * angle)
+            out[:, :, j] = quat.mul(turn, rot[:, :, j])
+    rise = (_toe_heights(out, offsets) - _toe_heights(rot, offsets)).mean(axis=-1)
+    lowered = root.copy()
+    lowered[..., 1] -= rise
+    return out.astype(rot.dtype), lowered.astype(root.dtype)
 
 
 # --------------------------------------------------------------------------- time warp

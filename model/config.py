@@ -33,6 +33,9 @@ class ModelConfig:
     lambda_reg: float = 0.1  # weight of L_Reg in the IK loss (paper's lambda)
     ik_pos_weight: float = 10.0  # end-effector positions (m^2) vs rotation-matrix MSE in L_S
     ik_frames: int = 4  # IK trained on the last frames of each window (real time uses the last one)
+    # Training only: the limbs of the pose the IK reads turned by a random rotation each (sd, deg), so
+    # that it learns to correct poses further off than the generator's on its own training data.
+    ik_input_noise_deg: float = 0.0
     dropout_prob: float = 0.15  # sampler's simulated tracking loss (a frozen sensor per window)
     stride: int = 8  # window stride over the training motions
     # Validation split (model/split.py): "style" holds the val_styles out of training whole;
@@ -47,6 +50,8 @@ class ModelConfig:
     noise_bias_cm: float = 0.0  # one offset per window and sensor (a calibration error; sd, cm)
     noise_bias_deg: float = 0.0  # the same for rotations (deg)
     posture_deg: float = 0.0  # the spine and chest bent per window (sd, deg; model/augment.py bend_posture)
+    posture_neck_deg: float = 0.0  # the neck bent per window, the head half back (sd, deg; bend_neck)
+    posture_knee_deg: float = 0.0  # both knees bent per window, the hips lowered (sd, deg; bend_knees)
     # Temporal consistency (ours, not the paper's): each sample is K consecutive real-time windows
     # (ending at t-K+1 .. t); the jerk and velocity of their last frames, the frames the daemon
     # shows, are matched to the ground truth's. 1 = off (the paper's training).

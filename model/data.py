@@ -27,6 +27,8 @@ from model.augment import (  # noqa: F401 (the augmentations, re-exported)
     SEGMENTS,
     Augment,
     add_sensor_noise,
+    bend_knees,
+    bend_neck,
     bend_posture,
     mirror_motion,
     mirror_rotations,
@@ -257,6 +259,10 @@ class WindowSampler:
                 pivot = p[-1] * np.array([1.0, 0.0, 1.0])
                 p = quat.rotate(yq, p - pivot) + pivot
             rot[b], root[b], offs[b] = r, p, o
+        if aug.posture_neck_deg > 0:
+            rot = bend_neck(rot, self.rng, aug.posture_neck_deg)
+        if aug.posture_knee_deg > 0:
+            rot, root = bend_knees(rot, root, offs, self.rng, aug.posture_knee_deg)
         world_pos, world_rot = fk.forward_kinematics(rot, root, offs[:, None], PARENTS)
         sp_pos = world_pos[:, :, SPARSE_JOINTS].copy()
         sp_rot = world_rot[:, :, SPARSE_JOINTS].copy()

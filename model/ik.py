@@ -141,8 +141,20 @@ class LearnedIK(nn.Module):
                 out.append(rot[:, j])
         return torch.stack(out, dim=1)
 
-    def from_dq(self, gen_dq: torch.Tensor, sparse_dq: torch.Tensor, offsets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Raw root-space DQs (N, J, 8), (N, 6, 8) -> (generator rotations, IK rotations), (N, J, 4)."""
+    def from_dq(self, gen_dq: torch.Tensor, sparse_dq: torch.Tensor, offsets: torch.Tensor,
+                perturb: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Raw root-space DQs (N, J, 8), (N, 6, 8) -> (generator rotations, IK rotations), (N, J, 4).
+        ``perturb`` (N, J, 4), training only: rotations that premultiply the pose the IK reads (the
+        generator's rotations returned are the clean ones, which L_Reg holds the IK to)."""
         rot, _ = split_dq(gen_dq)
         t_rot, t_pos = split_dq(sparse_dq)
-        return rot, self(rot, offsets, t_pos, t_rot)
+        seen = rot if perturb is None else tquat.normalize(tquat.mul(perturb, rot))
+        return rot, self(seen, offsets, t_pos, t_rot)
+
+    def limb_perturbation(self, n: int, sd_deg: float, like: torch.Tensor) -> torch.Tensor:
+        """(n, J, 4) random rotations for ``from_dq``'s ``perturb``: each limb joint turned by a
+        rotation vector of sd ``sd_deg`` per axis, the spine left alone."""
+        rv = torch.randn(n, self.n_joints, 3, dtype=like.dtype, device=like.device) * (sd_deg * torch.pi / 180.0)
+        limb = torch.zeros(self.n_joints, 1, dtype=like.dtype, device=like.device)
+        limb[list(self.owner)] = 1.0
+        return tquat.from_rotvec(rv * limb)

@@ -29,8 +29,9 @@ class _IKFromDQ(nn.Module):
         super().__init__()
         self.ik = ik
 
-    def forward(self, gen_dq: torch.Tensor, sparse: torch.Tensor, offsets: torch.Tensor):
-        return self.ik.from_dq(gen_dq, sparse, offsets)
+    def forward(self, gen_dq: torch.Tensor, sparse: torch.Tensor, offsets: torch.Tensor,
+                perturb: torch.Tensor | None = None):
+        return self.ik.from_dq(gen_dq, sparse, offsets, perturb)
 
 
 class Trainer:
@@ -82,7 +83,15 @@ class Trainer:
         return gen_dq, sparse, offsets, gt_rot, gt_pos
 
     def _ik(self, training: bool):
-        return self.ik_fwd if training else self.ik.from_dq
+        """The IK's forward: in training, through DDP and with the input perturbation (if any)."""
+        if not training:
+            return self.ik.from_dq
+        sd = self.cfg.ik_input_noise_deg
+
+        def forward(gen_dq, sparse, offsets):
+            perturb = self.ik.limb_perturbation(gen_dq.shape[0], sd, gen_dq) if sd > 0 else None
+            return self.ik_fwd(gen_dq, sparse, offsets, perturb)
+        return forward
 
     def ik_loss(self, t, pred, training: bool = False):
         gen_dq, sparse, offsets, gt_rot, gt_pos = self._ik_inputs(t, pred)

@@ -215,3 +215,65 @@ def test_posture_bends_the_spine_the_same_over_the_window(walk_file):
     head_moved = np.linalg.norm(wa[:, :, JOINT_INDEX["Head"]] - wb[:, :, JOINT_INDEX["Head"]], axis=-1)
     assert np.median(head_moved) > 0.03
     assert not np.allclose(a["q"], b["q"]) and not np.allclose(a["q_sparse"], b["q_sparse"])
+
+
+def test_neck_posture_turns_the_neck_and_half_back_the_head(walk_file):
+    from tracker_daemon.kinematics import quat
+
+    m = load_motions([walk_file], cache_dir=None)
+    clean = WindowSampler(m, augment=Augment(False, False, False, 0.0), seed=0)
+    bent = WindowSampler(m, augment=Augment(False, False, False, 0.0, posture_neck_deg=10.0), seed=0)
+    idx = np.arange(0, len(clean), 3)
+    a, b = clean.batch(0, idx), bent.batch(0, idx)
+    la, lb = a["local_rot"].astype(float), b["local_rot"].astype(float)
+    neck, head = JOINT_INDEX["Neck"], JOINT_INDEX["Head"]
+    others = [j for j in range(N_JOINTS) if j not in (neck, head)]
+    np.testing.assert_allclose(la[:, :, others], lb[:, :, others], atol=1e-6)
+    turns = []
+    for j in (neck, head):
+        turn = quat.mul(lb[:, :, j], quat.conj(la[:, :, j]))
+        turn *= np.sign(turn[..., :1])
+        np.testing.assert_allclose(turn, np.broadcast_to(turn[:, :1], turn.shape), atol=1e-5)  # held
+        t = turn[:, 0]
+        axis = t[:, 1:] / np.maximum(np.linalg.norm(t[:, 1:], axis=-1, keepdims=True), 1e-12)
+        turns.append(axis * quat.angle(t)[:, None])
+    np.testing.assert_allclose(turns[1], -0.5 * turns[0], atol=1e-5)  # the head turned half back
+    assert 3.0 < np.median(np.degrees(np.linalg.norm(turns[0], axis=-1))) < 20.0
+    wa, wb = a["world_pos"], b["world_pos"]
+    np.testing.assert_allclose(wa[:, :, JOINT_INDEX["Chest"]], wb[:, :, JOINT_INDEX["Chest"]], atol=1e-5)
+    assert np.median(np.linalg.norm(wa[:, :, head] - wb[:, :, head], axis=-1)) > 0.01
+
+
+def test_knee_posture_crouches_with_the_feet_kept(walk_file):
+    m = load_motions([walk_file], cache_dir=None)
+    clean = WindowSampler(m, augment=Augment(False, False, False, 0.0), seed=0)
+    bent = WindowSampler(m, augment=Augment(False, False, False, 0.0, posture_knee_deg=15.0), seed=0)
+    idx = np.arange(0, len(clean), 3)
+    a, b = clean.batch(0, idx), bent.batch(0, idx)
+    wa, wb = a["world_pos"].astype(float), b["world_pos"].astype(float)
+    drop = wa[:, :, 0, 1] - wb[:, :, 0, 1]  # the hips lowered ...
+    assert np.all(drop >= -1e-6) and np.median(drop) > 0.002
+    np.testing.assert_allclose(wa[:, :, 0, [0, 2]], wb[:, :, 0, [0, 2]], atol=1e-6)  # ... straight down
+    for n in ("LeftToes", "RightToes"):  # the feet stay close (the mean of both rises exactly cancelled)
+        j = JOINT_INDEX[n]
+        moved = np.linalg.norm(wa[:, :, j] - wb[:, :, j], axis=-1)
+        assert np.median(moved) < 0.02
+    toes = [JOINT_INDEX["LeftToes"], JOINT_INDEX["RightToes"]]
+    np.testing.assert_allclose(wa[:, :, toes, 1].mean(-1), wb[:, :, toes, 1].mean(-1), atol=1e-5)
+    for n in ("LeftLowerLeg", "RightLowerLeg"):  # the knees go forward (the avatar faces +Z in root space)
+        j = JOINT_INDEX[n]
+        fwd = quat_forward_shift(a, b, j)
+        assert np.median(fwd) > 0.015  # (and further than the feet moved)
+    for n in ("Head", "LeftHand"):  # the upper body rides down with the hips
+        j = JOINT_INDEX[n]
+        np.testing.assert_allclose(wa[:, :, j, 1] - wb[:, :, j, 1], drop, atol=1e-5)
+
+
+def quat_forward_shift(a, b, j):
+    """How far joint j moved along the hips' forward (heading) axis between batches a and b."""
+    from tracker_daemon.kinematics import quat
+
+    hips = a["local_rot"][:, :, 0].astype(float)  # the root's local rotation is its world rotation
+    fwd = quat.rotate(hips, np.array([0.0, 0.0, 1.0]))
+    d = b["world_pos"][:, :, j].astype(float) - a["world_pos"][:, :, j].astype(float)
+    return (d * fwd).sum(-1)

@@ -71,6 +71,33 @@ def test_ik_never_changes_the_spine(sampler, batch):
     assert torch.equal(fk_root_space(ik_rot, offsets)[:, spine], fk_root_space(gen_rot, offsets)[:, spine])
 
 
+def test_ik_input_noise_turns_only_the_limbs_the_ik_reads(sampler, batch):
+    from model.kinematics import quat as tquat
+
+    tr = _trainer(sampler)
+    t = tr.tensors(batch)
+    with torch.no_grad():
+        pred = tr.gen(t["qsn"], t["dn"], t["sn"])
+        gen_dq, sparse, offsets, _, _ = tr._ik_inputs(t, pred)
+        torch.manual_seed(1)
+        perturb = tr.ik.limb_perturbation(gen_dq.shape[0], 10.0, gen_dq)
+        clean, seen = tr.ik.from_dq(gen_dq, sparse, offsets, perturb)  # an untrained IK: what it read
+    assert torch.equal(clean, split_dq(gen_dq)[0])  # the generator's pose comes back clean (for L_Reg)
+    spine = list(SPINE_JOINTS)
+    limbs = [j for j in range(21) if j not in spine]
+    assert torch.equal(perturb[:, spine], perturb.new_tensor([1.0, 0, 0, 0]).expand(len(perturb), len(spine), 4))
+    assert torch.allclose(seen[:, spine], clean[:, spine])
+    turn = tquat.mul(seen[:, limbs], tquat.conj(clean[:, limbs]))
+    deg = torch.rad2deg(2 * torch.atan2(turn[..., 1:].norm(dim=-1), turn[..., 0].abs()))
+    assert 10.0 < deg.median().item() < 20.0  # a rotation vector of sd 10 deg per axis: median ~15 deg
+    # and training with it runs and lowers the IK's loss on clean input (what evaluate sees)
+    tr2 = Trainer(ModelConfig(ik_frames=8, ik_input_noise_deg=5.0), tr.gen, tr.ik, tr.norm)
+    before = tr2.evaluate([batch])["l_ik"]
+    for _ in range(5):
+        tr2.step(batch)
+    assert tr2.evaluate([batch])["l_ik"] < before
+
+
 def test_untrained_ik_is_identity_and_fk_matches_targets(sampler, batch):
     tr = _trainer(sampler)
     t = tr.tensors(batch)

@@ -34,6 +34,13 @@ def normalize(q: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
     return q / q.norm(dim=-1, keepdim=True).clamp_min(eps)
 
 
+def from_rotvec(v: torch.Tensor) -> torch.Tensor:
+    """Rotation vectors (..., 3) (axis times angle, radians) -> unit quaternions (..., 4)."""
+    a = v.norm(dim=-1, keepdim=True)
+    axis = v / a.clamp_min(1e-12)
+    return normalize(torch.cat([torch.cos(0.5 * a), torch.sin(0.5 * a) * axis], dim=-1))
+
+
 def rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4)."""
     w = q[..., :1]
