@@ -190,14 +190,19 @@ def test_sensor_noise_perturbs_the_input_not_the_target(walk_file):
     assert np.sqrt((ang**2).mean() / 3) == pytest.approx(2.0, rel=0.05)
 
 
+def _clean_and_bent(path, **posture):
+    """The same windows of one clip, without and with a posture augmentation (nothing else on)."""
+    m = load_motions([path], cache_dir=None)
+    clean = WindowSampler(m, augment=Augment(False, False, False, 0.0), seed=0)
+    bent = WindowSampler(m, augment=Augment(False, False, False, 0.0, **posture), seed=0)
+    idx = np.arange(0, len(clean), 3)
+    return clean.batch(0, idx), bent.batch(0, idx)
+
+
 def test_posture_bends_the_spine_the_same_over_the_window(walk_file):
     from tracker_daemon.kinematics import quat
 
-    m = load_motions([walk_file], cache_dir=None)
-    clean = WindowSampler(m, augment=Augment(False, False, False, 0.0), seed=0)
-    bent = WindowSampler(m, augment=Augment(False, False, False, 0.0, posture_deg=10.0), seed=0)
-    idx = np.arange(0, len(clean), 3)
-    a, b = clean.batch(0, idx), bent.batch(0, idx)
+    a, b = _clean_and_bent(walk_file, posture_deg=10.0)
     la, lb = a["local_rot"].astype(float), b["local_rot"].astype(float)
     spine, chest = JOINT_INDEX["Spine"], JOINT_INDEX["Chest"]
     others = [j for j in range(N_JOINTS) if j not in (spine, chest)]
@@ -220,11 +225,7 @@ def test_posture_bends_the_spine_the_same_over_the_window(walk_file):
 def test_neck_posture_turns_the_neck_and_half_back_the_head(walk_file):
     from tracker_daemon.kinematics import quat
 
-    m = load_motions([walk_file], cache_dir=None)
-    clean = WindowSampler(m, augment=Augment(False, False, False, 0.0), seed=0)
-    bent = WindowSampler(m, augment=Augment(False, False, False, 0.0, posture_neck_deg=10.0), seed=0)
-    idx = np.arange(0, len(clean), 3)
-    a, b = clean.batch(0, idx), bent.batch(0, idx)
+    a, b = _clean_and_bent(walk_file, posture_neck_deg=10.0)
     la, lb = a["local_rot"].astype(float), b["local_rot"].astype(float)
     neck, head = JOINT_INDEX["Neck"], JOINT_INDEX["Head"]
     others = [j for j in range(N_JOINTS) if j not in (neck, head)]
@@ -245,11 +246,7 @@ def test_neck_posture_turns_the_neck_and_half_back_the_head(walk_file):
 
 
 def test_knee_posture_crouches_with_the_feet_kept(walk_file):
-    m = load_motions([walk_file], cache_dir=None)
-    clean = WindowSampler(m, augment=Augment(False, False, False, 0.0), seed=0)
-    bent = WindowSampler(m, augment=Augment(False, False, False, 0.0, posture_knee_deg=15.0), seed=0)
-    idx = np.arange(0, len(clean), 3)
-    a, b = clean.batch(0, idx), bent.batch(0, idx)
+    a, b = _clean_and_bent(walk_file, posture_knee_deg=15.0)
     wa, wb = a["world_pos"].astype(float), b["world_pos"].astype(float)
     drop = wa[:, :, 0, 1] - wb[:, :, 0, 1]  # the hips lowered ...
     assert np.all(drop >= -1e-6) and np.median(drop) > 0.002
