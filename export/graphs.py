@@ -82,8 +82,8 @@ class StaticGraph(nn.Module):
 
 class VectorIK(nn.Module):
     """``LearnedIK`` as a handful of batched tensor ops (the same arithmetic): FK through
-    rotation matrices and a constant ancestor matrix, the four limb MLPs as one
-    batched matmul per layer, the limb joints put back with one gather. The
+    rotation matrices and a constant ancestor matrix, each stage's limb MLPs as one
+    batched matmul per layer, its joints put back with one gather. The
     module's Python loops over joints would become ~1500 tiny ONNX nodes."""
 
     def __init__(self, ik: LearnedIK) -> None:
@@ -95,14 +95,29 @@ class VectorIK(nn.Module):
         if len(lens) != 1:
             raise ValueError("VectorIK needs limb chains of one length")
         self.chain_len = L = lens.pop()
-        self.n_limbs = len(ik.chains)
-        self.register_buffer("chains", torch.tensor([list(c) for c in ik.chains], dtype=torch.long))
-        self.register_buffer("rot_idx", torch.tensor([[b] + list(c) for b, c in zip(ik.bases, ik.chains)],
+        self.n_stages = len(ik.stages)
+        self.stage_sizes = [len(stage) for stage in ik.stages]
+        layers_of = [[m for m in mlp.net if isinstance(m, nn.Linear)] for mlp in ik.mlps]
+        self.n_layers = len(layers_of[0])
+        for si, stage in enumerate(ik.stages):  # each stage's buffers end in _{si}
+            chains = [ik.chains[li] for li in stage]
+            self._buffer("chains", si, torch.tensor([list(c) for c in chains], dtype=torch.long))
+            self._buffer("rot_idx", si, torch.tensor([[ik.bases[li]] + list(ik.chains[li]) for li in stage],
                                                      dtype=torch.long))
-        self.register_buffer("chain_first", torch.tensor([c[0] for c in ik.chains], dtype=torch.long))
-        self.register_buffer("chain_last", torch.tensor([c[-1] for c in ik.chains], dtype=torch.long))
-        self.register_buffer("chain_rest", torch.tensor([list(c[1:]) for c in ik.chains], dtype=torch.long))
-        self.register_buffer("targets", torch.tensor(list(ik.targets), dtype=torch.long))
+            self._buffer("chain_first", si, torch.tensor([c[0] for c in chains], dtype=torch.long))
+            self._buffer("chain_last", si, torch.tensor([c[-1] for c in chains], dtype=torch.long))
+            self._buffer("chain_rest", si, torch.tensor([list(c[1:]) for c in chains], dtype=torch.long))
+            self._buffer("targets", si, torch.tensor([ik.targets[li] for li in stage], dtype=torch.long))
+            # MLPs stacked per layer: (limbs, in, out) and (limbs, 1, out).
+            layers = [layers_of[li] for li in stage]
+            for k in range(self.n_layers):
+                self._buffer(f"mlp_w{k}", si, torch.stack([ls[k].weight.detach().t() for ls in layers]).contiguous())
+                self._buffer(f"mlp_b{k}", si, torch.stack([ls[k].bias.detach()[None] for ls in layers]).contiguous())
+            select = list(range(J))
+            for n, c in enumerate(chains):
+                for k, j in enumerate(c):
+                    select[j] = J + n * L + k
+            self._buffer("select", si, torch.tensor(select, dtype=torch.long))
         # FK: pos[j] = sum over ancestors-or-self a of j (a not the root) of R[parent(a)] @ offset[a],
         # with the root's frame the identity (root space).
         anc = np.zeros((J, J))
@@ -116,18 +131,13 @@ class VectorIK(nn.Module):
         use_parent = np.array([1.0 if p > 0 else 0.0 for p in parents])
         self.register_buffer("use_parent", _f32(use_parent).reshape(1, J, 1, 1))
         self.register_buffer("eye", torch.eye(3).reshape(1, 1, 3, 3))
-        # MLPs stacked per layer: (limbs, in, out) and (limbs, 1, out).
-        layers = [[m for m in mlp.net if isinstance(m, nn.Linear)] for mlp in ik.mlps]
-        self.n_layers = len(layers[0])
-        for k in range(self.n_layers):
-            self.register_buffer(f"mlp_w{k}", torch.stack([ls[k].weight.detach().t() for ls in layers]).contiguous())
-            self.register_buffer(f"mlp_b{k}", torch.stack([ls[k].bias.detach()[None] for ls in layers]).contiguous())
-        select = list(range(J))
-        for li, c in enumerate(ik.chains):
-            for k, j in enumerate(c):
-                select[j] = J + li * L + k
-        self.register_buffer("select", torch.tensor(select, dtype=torch.long))
         self.register_buffer("identity", torch.tensor([1.0, 0.0, 0.0, 0.0]))
+
+    def _buffer(self, name: str, stage: int, value: torch.Tensor) -> None:
+        self.register_buffer(f"{name}_{stage}", value)
+
+    def _get(self, name: str, stage: int) -> torch.Tensor:
+        return getattr(self, f"{name}_{stage}")
 
     def fk(self, mat: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
         """Root-space positions (N, J, 3) from rotation matrices (N, J, 3, 3)."""
@@ -138,30 +148,38 @@ class VectorIK(nn.Module):
 
     def forward(self, rot: torch.Tensor, offsets: torch.Tensor, target_pos: torch.Tensor,
                 target_rot: torch.Tensor) -> torch.Tensor:
+        for si in range(self.n_stages):
+            rot = self._stage(si, rot, offsets, target_pos, target_rot)
+        return rot
+
+    def _stage(self, si: int, rot: torch.Tensor, offsets: torch.Tensor, target_pos: torch.Tensor,
+               target_rot: torch.Tensor) -> torch.Tensor:
         N = rot.shape[0]
         mat = tquat.to_matrix_onnx(rot)
         pos = self.fk(mat, offsets)
         r6 = rot6d_from_matrix(mat)
-        tp = torch.index_select(target_pos, 1, self.targets)  # (N, limbs, 3)
-        tr6 = rot6d_from_matrix(tquat.to_matrix_onnx(torch.index_select(target_rot, 1, self.targets)))
-        p_first = torch.index_select(pos, 1, self.chain_first)
-        p_last = torch.index_select(pos, 1, self.chain_last)
-        nl = self.n_limbs
+        targets = self._get("targets", si)
+        tp = torch.index_select(target_pos, 1, targets)  # (N, limbs, 3)
+        tr6 = rot6d_from_matrix(tquat.to_matrix_onnx(torch.index_select(target_rot, 1, targets)))
+        p_first = torch.index_select(pos, 1, self._get("chain_first", si))
+        p_last = torch.index_select(pos, 1, self._get("chain_last", si))
+        nl = self.stage_sizes[si]
         feat = torch.cat([
-            torch.index_select(r6, 1, self.rot_idx.reshape(-1)).reshape(N, nl, -1),
+            torch.index_select(r6, 1, self._get("rot_idx", si).reshape(-1)).reshape(N, nl, -1),
             p_first, tp - p_first, tp - p_last, tr6,
-            torch.index_select(offsets, 1, self.chain_rest.reshape(-1)).reshape(N, nl, -1),
+            torch.index_select(offsets, 1, self._get("chain_rest", si).reshape(-1)).reshape(N, nl, -1),
         ], dim=-1).transpose(0, 1)  # (limbs, N, in)
         x = feat
         for k in range(self.n_layers):
-            x = torch.matmul(x, getattr(self, f"mlp_w{k}")) + getattr(self, f"mlp_b{k}")
+            x = torch.matmul(x, self._get(f"mlp_w{k}", si)) + self._get(f"mlp_b{k}", si)
             if k < self.n_layers - 1:
                 x = torch.relu(x)
         delta = x.transpose(0, 1).reshape(N, nl, self.chain_len, 4)
         corr = tquat.normalize(delta + self.identity)
-        chain_rot = torch.index_select(rot, 1, self.chains.reshape(-1)).reshape(N, nl, self.chain_len, 4)
+        chains = self._get("chains", si)
+        chain_rot = torch.index_select(rot, 1, chains.reshape(-1)).reshape(N, nl, self.chain_len, 4)
         new = tquat.normalize(tquat.mul_onnx(corr, chain_rot)).reshape(N, nl * self.chain_len, 4)
-        return torch.index_select(torch.cat([rot, new], dim=1), 1, self.select)
+        return torch.index_select(torch.cat([rot, new], dim=1), 1, self._get("select", si))
 
     @staticmethod
     def split_dq(dq: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

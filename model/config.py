@@ -20,6 +20,8 @@ class ModelConfig:
     padding_mode: str = "reflect"
     ik_hidden: int = 128  # paper: 128
     ik_layers: int = 2  # hidden layers per limb MLP (paper: 2)
+    # Ours: a fifth IK network for the spine chain onto the headset, run before the limbs (model/ik.py).
+    ik_head: bool = False
     # Real-time inference (ours): estimates of the current frame on this many phases of the
     # stride grid, blended (tracker_daemon/engines/shift_ensemble.py); 1 is the paper's inference.
     inference_phases: int = 1

@@ -14,6 +14,11 @@ and outputs, per chain joint (including the end effector), a root-space correcti
 quaternion that premultiplies the generator's rotation (the last layer starts at
 zero, so an untrained IK returns the generator's pose). The spine (Hips..Head)
 is passed through untouched, bit for bit.
+
+Ours, not the paper's (``ModelConfig.ik_head``, off by default): a fifth network of the same
+shape for the spine chain (Spine, Chest, Neck, Head onto the headset, the hips its base). It
+runs first; the limbs then read the pose it corrected (their bases, the chest's shoulders and
+the hips, sit where the corrected spine puts them).
 """
 from __future__ import annotations
 
@@ -23,9 +28,15 @@ import torch.nn as nn
 from model.config import ModelConfig
 from model.kinematics import dualquat as tdualquat
 from model.kinematics import quat as tquat
-from tracker_daemon.kinematics.skeleton import LIMB_CHAINS, PARENTS, SPARSE_JOINTS
+from tracker_daemon.kinematics.skeleton import (
+    LIMB_CHAINS,
+    PARENTS,
+    SPARSE_JOINTS,
+    SPINE_JOINTS,
+)
 
 LIMB_NAMES = ("left_arm", "right_arm", "left_leg", "right_leg")
+HEAD_CHAIN = tuple(SPINE_JOINTS[1:])  # Spine, Chest, Neck, Head (the hips stay the root's)
 
 
 def rot6d_from_matrix(m: torch.Tensor) -> torch.Tensor:
@@ -82,12 +93,16 @@ class LimbMLP(nn.Module):
 
 
 class LearnedIK(nn.Module):
-    """Four limb MLPs applied to one frame's pose.
+    """Four limb MLPs (five with ``cfg.ik_head``) applied to one frame's pose.
 
     ``forward(rot, offsets, target_pos, target_rot) -> rot'``:
       rot (N, J, 4) generator's root-space rotations (unit), offsets (N, J, 3) metres,
       target_pos (N, 6, 3) / target_rot (N, 6, 4) the sparse joints in root space,
-      SPARSE_JOINTS order. Returns (N, J, 4): limbs replaced, spine untouched.
+      SPARSE_JOINTS order. Returns (N, J, 4): limbs replaced, spine untouched (with the
+      head network: the spine too, before the limbs).
+
+    ``chains[i]`` is network ``i``'s joints (the limbs in ``LIMB_NAMES`` order, then the head's);
+    ``stages`` the networks in the order they run, each stage from the pose the one before left.
     """
 
     N_IN = 5 * 6 + 3 + 3 + 3 + 6 + 3 * 3
@@ -99,6 +114,11 @@ class LearnedIK(nn.Module):
         self.n_joints = len(self.parents)
         sparse = [int(j) for j in SPARSE_JOINTS]
         self.chains = [tuple(LIMB_CHAINS[n]) for n in LIMB_NAMES]
+        limbs = list(range(len(self.chains)))
+        self.stages: list[list[int]] = [limbs]
+        if cfg.ik_head:  # appended, so a checkpoint without it loads into the first four
+            self.chains.append(HEAD_CHAIN)
+            self.stages = [[len(self.chains) - 1], limbs]
         self.bases = [self.parents[c[0]] for c in self.chains]
         self.targets = [sparse.index(c[-1]) for c in self.chains]  # index into the sparse list
         self.mlps = nn.ModuleList(LimbMLP(self.N_IN, 4 * len(c), cfg.ik_hidden, cfg.ik_layers) for c in self.chains)
@@ -106,16 +126,26 @@ class LearnedIK(nn.Module):
         for li, c in enumerate(self.chains):
             for k, j in enumerate(c):
                 owner[j] = (li, k)
-        self.owner = owner  # joint -> (limb, position in chain); spine joints absent
+        self.owner = owner  # joint -> (limb, position in chain); spine joints absent (no head network)
         self.spine = [j for j in range(self.n_joints) if j not in owner]
+        self.end_effectors = [c[-1] for c in self.chains]  # what L_S puts on the targets
+        self.inner_joints = [j for c in self.chains for j in c[:-1]]  # what L_Reg keeps near the generator
         self.register_buffer("identity", torch.tensor([1.0, 0.0, 0.0, 0.0]))
 
     def forward(self, rot: torch.Tensor, offsets: torch.Tensor, target_pos: torch.Tensor,
                 target_rot: torch.Tensor) -> torch.Tensor:
+        for stage in self.stages:
+            rot = self._stage(stage, rot, offsets, target_pos, target_rot)
+        return rot
+
+    def _stage(self, stage: list[int], rot: torch.Tensor, offsets: torch.Tensor, target_pos: torch.Tensor,
+               target_rot: torch.Tensor) -> torch.Tensor:
+        """The networks of one stage on ``rot``; every joint not theirs as it came."""
         pos = fk_root_space(rot, offsets, self.parents)
         r6 = rot6d(rot)
-        new: list[torch.Tensor] = []
-        for li, (chain, base, ti) in enumerate(zip(self.chains, self.bases, self.targets)):
+        new: dict[int, torch.Tensor] = {}
+        for li in stage:
+            chain, base, ti = self.chains[li], self.bases[li], self.targets[li]
             idx = [base] + list(chain)
             tp = target_pos[:, ti]
             feat = torch.cat(
@@ -131,11 +161,11 @@ class LearnedIK(nn.Module):
             )
             delta = self.mlps[li](feat).reshape(-1, len(chain), 4)
             corr = tquat.normalize(delta + self.identity)
-            new.append(tquat.normalize(tquat.mul(corr, rot[:, list(chain)])))
+            new[li] = tquat.normalize(tquat.mul(corr, rot[:, list(chain)]))
         out = []
         for j in range(self.n_joints):
-            if j in self.owner:
-                li, k = self.owner[j]
+            li, k = self.owner.get(j, (-1, 0))
+            if li in new:
                 out.append(new[li][:, k])
             else:
                 out.append(rot[:, j])
@@ -158,3 +188,15 @@ class LearnedIK(nn.Module):
         limb = torch.zeros(self.n_joints, 1, dtype=like.dtype, device=like.device)
         limb[list(self.owner)] = 1.0
         return tquat.from_rotvec(rv * limb)
+
+
+def with_head_network(ik: LearnedIK, cfg: ModelConfig) -> LearnedIK:
+    """``ik``'s four limb networks in a LearnedIK of ``cfg`` (``ik_head`` on): the head's network new,
+    its last layer zero, so the pose is ``ik``'s until it trains."""
+    if not cfg.ik_head or len(ik.chains) != len(LIMB_NAMES):
+        raise ValueError("with_head_network: from a four-limb IK to a config with ik_head")
+    out = LearnedIK(cfg, ik.parents)
+    missing, unexpected = out.load_state_dict(ik.state_dict(), strict=False)
+    if unexpected or any(not k.startswith(f"mlps.{len(LIMB_NAMES)}.") for k in missing):
+        raise ValueError(f"with_head_network: the limb networks do not match ({missing + unexpected})")
+    return out

@@ -40,18 +40,24 @@ def loss_ik(
     gt_rot: torch.Tensor,
     lambda_reg: float = 0.1,
     pos_weight: float = 10.0,
+    end_effectors: list[int] | None = None,
+    inner_joints: list[int] | None = None,
 ) -> IKLoss:
     """All inputs root space, (N, J, 4) rotations / (N, J, 3) positions (metres).
 
-    L_S: FK positions and rotation matrices of hands and toes vs ground truth.
-    L_Reg: FK positions and rotations of the other limb joints vs the generator's.
+    L_S: FK positions and rotation matrices of hands and toes (``end_effectors``: the IK's, which
+    with its head network include the head) vs ground truth.
+    L_Reg: FK positions and rotations of the other limb joints (``inner_joints``) vs the generator's.
+    ``ee_cm`` is over hands and toes whatever the IK, so that logs compare.
     """
+    ee = EE if end_effectors is None else list(end_effectors)
+    inner = LIMB_INNER if inner_joints is None else list(inner_joints)
     p_ik = fk_root_space(ik_rot, offsets, PARENTS)
     p_gen = fk_root_space(gen_rot, offsets, PARENTS)
     m_ik = tquat.to_matrix(ik_rot)
-    l_s = pos_weight * mse(p_ik[:, EE], gt_pos[:, EE]) + mse(m_ik[:, EE], tquat.to_matrix(gt_rot[:, EE]))
-    l_reg = pos_weight * mse(p_ik[:, LIMB_INNER], p_gen[:, LIMB_INNER]) + mse(
-        m_ik[:, LIMB_INNER], tquat.to_matrix(gen_rot[:, LIMB_INNER])
+    l_s = pos_weight * mse(p_ik[:, ee], gt_pos[:, ee]) + mse(m_ik[:, ee], tquat.to_matrix(gt_rot[:, ee]))
+    l_reg = pos_weight * mse(p_ik[:, inner], p_gen[:, inner]) + mse(
+        m_ik[:, inner], tquat.to_matrix(gen_rot[:, inner])
     )
     with torch.no_grad():
         ee_cm = 100.0 * (p_ik[:, EE] - gt_pos[:, EE]).norm(dim=-1).mean()

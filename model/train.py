@@ -33,7 +33,7 @@ from model.data import (
     load_motions,
 )
 from model.generator import Generator
-from model.ik import LearnedIK
+from model.ik import LearnedIK, with_head_network
 from model.split import SPLITS, make_split, parse_styles, split_hash
 from model.train_log import Progress, append_log, fmt_time, plot_losses
 from model.trainer import Trainer, lr_at
@@ -155,6 +155,8 @@ def _run(args, dd: distributed.Dist) -> int:
         if changed:
             return _fail(f"--set {changed[0]}: the architecture cannot change when fine-tuning "
                          f"(--init-from {args.init_from})")
+        if init and init.config.ik_head and not cfg.ik_head:
+            return _fail(f"--set ik_head=false: {args.init_from} has a trained head IK network")
     if args.batch_size is not None:
         cfg.batch_size = args.batch_size
     if args.lr is not None:
@@ -235,6 +237,9 @@ def _run(args, dd: distributed.Dist) -> int:
     elif init:
         norm, gen, ik = init.norm, init.generator, init.ik
         log.info("fine-tuning from %s (step %d, %.1f min trained)", args.init_from, init.step, init.elapsed_s / 60)
+        if cfg.ik_head and not init.config.ik_head:
+            ik = with_head_network(init.ik, cfg)
+            log.info("--set ik_head=true: a new head IK network (it starts as the identity; the limbs' four as trained)")
     else:
         # Rank 0's statistics for every process (each samples its own windows).
         norm = NormStats.compute(sampler, n_batches=8 if len(sampler) > 2048 else 2, batch_size=256) if dd.main else None

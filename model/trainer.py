@@ -93,10 +93,14 @@ class Trainer:
             return self.ik_fwd(gen_dq, sparse, offsets, perturb)
         return forward
 
+    def _loss_ik(self, ik_rot, gen_rot, offsets, gt_pos, gt_rot):
+        return loss_ik(ik_rot, gen_rot, offsets, gt_pos, gt_rot, self.cfg.lambda_reg, self.cfg.ik_pos_weight,
+                       self.ik.end_effectors, self.ik.inner_joints)
+
     def ik_loss(self, t, pred, training: bool = False):
         gen_dq, sparse, offsets, gt_rot, gt_pos = self._ik_inputs(t, pred)
         gen_rot, ik_rot = self._ik(training)(gen_dq, sparse, offsets)
-        return loss_ik(ik_rot, gen_rot, offsets, gt_pos, gt_rot, self.cfg.lambda_reg, self.cfg.ik_pos_weight)
+        return self._loss_ik(ik_rot, gen_rot, offsets, gt_pos, gt_rot)
 
     # With cfg.temporal_frames = K > 1 a batch holds B samples of K consecutive windows
     # (WindowSampler(consecutive=K)); the real-time frames are the windows' last frames.
@@ -118,7 +122,7 @@ class Trainer:
     def ik_loss_realtime(self, t, pred, training: bool = False):
         gen_dq, sparse, offsets, gt_rot, gt_pos = self._last_frames(t, pred)
         gen_rot, ik_rot = self._ik(training)(gen_dq, sparse, offsets)
-        li = loss_ik(ik_rot, gen_rot, offsets, gt_pos, gt_rot, self.cfg.lambda_reg, self.cfg.ik_pos_weight)
+        li = self._loss_ik(ik_rot, gen_rot, offsets, gt_pos, gt_rot)
         l_t = self.temporal_loss(ik_rot, offsets, gt_pos)
         return li, l_t, li.total + self.cfg.temporal_weight_ik * l_t
 

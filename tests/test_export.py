@@ -16,7 +16,7 @@ from export.bench import count_macs
 from export.graphs import RealtimeGraph, StaticGraph, VectorIK
 from export.metadata import metadata_for, read_metadata
 from export.onnx_export import export_model
-from export.parity import synthetic_windows
+from export.parity import synthetic_windows, synthetic_world_windows
 from export.reference import EagerReference, prepare
 from export.tick_graph import BlendBack, PhaseFront
 from export.time_plan import plan_time, time_ops, upsample_matrix
@@ -39,9 +39,9 @@ from tracker_daemon.motion.retarget import load_canonical
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _random_model(seed: int = 0):
+def _random_model(seed: int = 0, **config):
     torch.manual_seed(seed)
-    cfg = ModelConfig()
+    cfg = ModelConfig(**config)
     gen, ik = Generator(cfg).eval(), LearnedIK(cfg).eval()
     rng = np.random.default_rng(seed)
     J = len(JOINT_NAMES)
@@ -143,8 +143,9 @@ def test_tick_graph_front_and_back_equal_the_numpy_they_replace(walk_file, varie
         assert np.abs(local.numpy() - dualquat.local_from_root_space(want, np.asarray(PARENTS))).max() < 1e-6
 
 
-def test_vector_ik_equals_learned_ik():
-    l = _random_model(3)
+@pytest.mark.parametrize("ik_head", [False, True])
+def test_vector_ik_equals_learned_ik(ik_head):
+    l = _random_model(3, ik_head=ik_head)
     g = torch.Generator().manual_seed(0)
     rot = torch.nn.functional.normalize(torch.randn(16, 21, 4, generator=g), dim=-1)
     gen_dq = tdualquat.from_rot_trans(rot, 0.3 * torch.randn(16, 21, 3, generator=g))
@@ -325,6 +326,29 @@ def test_plain_inference_export_runs_the_papers_method(loaded, walk_file, tmp_pa
         pw = fk.forward_kinematics(want, root, offsets, PARENTS)[0]
         worst_mm = max(worst_mm, float(np.linalg.norm(pg - pw, axis=-1).max()) * 1000.0)
     assert worst_mm <= 1.0
+
+
+def test_head_network_exports_at_parity(loaded, tmp_path):
+    """``ik_head`` (ours): a fifth IK network, run before the limbs, goes into the graphs at parity with torch."""
+    import dataclasses
+
+    from model.ik import with_head_network
+
+    cfg = dataclasses.replace(loaded.config, ik_head=True)
+    ik = with_head_network(loaded.ik, cfg).eval()
+    with torch.no_grad():
+        ik.mlps[4].net[-1].weight.normal_(0.0, 0.02)  # a head network that turns the spine
+    head = dataclasses.replace(loaded, config=cfg, ik=ik)
+    res = export_model(head, tmp_path, phases=1, reach=False)
+    assert res.parity["realtime"] <= 1e-4
+    rec, plain = Reconstructor(head, phases=1), Reconstructor(loaded, phases=1)
+    sp, sr, offsets = synthetic_world_windows(loaded.config.window, 1)
+    eng = OnnxPoseEngine(tmp_path)
+    eng.set_skeleton(offsets)
+    local = eng.infer(sp[0], sr[0])
+    want = rec.infer_windows(sp, sr, offsets)[0][0]
+    assert np.abs(dualquat.local_from_root_space_rot(want, PARENTS) - local).max() < 1e-4
+    assert np.abs(want - plain.infer_windows(sp, sr, offsets)[0][0]).max() > 1e-3  # the spine did turn
 
 
 def test_cli_refuses_a_missing_checkpoint(tmp_path):

@@ -98,6 +98,60 @@ def test_ik_input_noise_turns_only_the_limbs_the_ik_reads(sampler, batch):
     assert tr2.evaluate([batch])["l_ik"] < before
 
 
+def test_head_network_turns_the_spine_first_and_the_limbs_follow_it(sampler, batch):
+    """ik_head (ours): the fifth network moves Spine..Head and nothing else; the limbs then read the
+    corrected spine, so their positions are where that spine puts them."""
+    from model.ik import with_head_network
+
+    tr = _trainer(sampler)
+    for m in tr.ik.mlps:  # a non-trivial four-limb IK
+        torch.nn.init.normal_(m.net[-1].bias, std=0.2)
+    cfg = ModelConfig(ik_frames=8, ik_head=True)
+    head = with_head_network(tr.ik, cfg)
+    assert len(head.mlps) == 5 and head.stages == [[4], [0, 1, 2, 3]]
+    t = tr.tensors(batch)
+    with torch.no_grad():
+        pred = tr.gen(t["qsn"], t["dn"], t["sn"])
+        gen_dq, sparse, offsets, _, _ = tr._ik_inputs(t, pred)
+        _, four = tr.ik.from_dq(gen_dq, sparse, offsets)
+        _, five = head.from_dq(gen_dq, sparse, offsets)
+        assert torch.allclose(four, five, atol=1e-6)  # its last layer starts at zero: the four-limb IK's pose
+        torch.nn.init.normal_(head.mlps[4].net[-1].bias, std=0.2)
+        gen_rot, turned = head.from_dq(gen_dq, sparse, offsets)
+        spine = list(SPINE_JOINTS)
+        assert torch.equal(turned[:, 0], gen_rot[:, 0])  # the hips stay the root's
+        assert not torch.allclose(turned[:, spine[1:]], gen_rot[:, spine[1:]])
+        # the limbs: the four networks on the turned spine (not on the generator's)
+        alone = LearnedIK(ModelConfig(ik_frames=8, ik_head=True))
+        alone.load_state_dict(head.state_dict())
+        alone.stages = [[4]]
+        spine_only = alone(gen_rot, offsets, *reversed(split_dq(sparse)))
+        alone.stages = [[0, 1, 2, 3]]
+        assert torch.equal(alone(spine_only, offsets, *reversed(split_dq(sparse))), turned)
+    # training pulls the head onto the headset: the ground truth's pose with its spine turned as the
+    # pose the IK reads, the head's error falls
+    from model.kinematics import quat as tquat
+    from model.losses import loss_ik
+
+    head = LearnedIK(cfg)  # untrained: the limbs' networks start at zero too
+    opt = torch.optim.AdamW(head.parameters(), lr=1e-3)
+    gt, sparse, offsets = t["q"].flatten(0, 1), t["q_sparse"].flatten(0, 1), t["s"][:, None].expand(-1, 64, -1, -1)
+    gt, sparse, offsets = gt[::8], sparse[::8], offsets.flatten(0, 1)[::8]
+    gt_rot, gt_pos = split_dq(gt)
+    rv = torch.zeros(len(gt), 21, 3)
+    rv[:, 1:5] = torch.randn(len(gt), 4, 3, generator=torch.Generator().manual_seed(0)) * 0.1
+    perturb = tquat.from_rotvec(rv)
+    errors = []
+    for _ in range(30):
+        clean, rot = head.from_dq(gt, sparse, offsets, perturb)
+        errors.append((fk_root_space(rot, offsets)[:, 4] - gt_pos[:, 4]).norm(dim=-1).mean().item())
+        li = loss_ik(rot, clean, offsets, gt_pos, gt_rot, 0.1, 10.0, head.end_effectors, head.inner_joints)
+        opt.zero_grad()
+        li.total.backward()
+        opt.step()
+    assert errors[-1] < 0.8 * errors[0]
+
+
 def test_untrained_ik_is_identity_and_fk_matches_targets(sampler, batch):
     tr = _trainer(sampler)
     t = tr.tensors(batch)

@@ -58,6 +58,21 @@ def test_fine_tune_with_the_temporal_loss(tmp_path, bundled_data_dir):
                           "--max-steps", "1", "--set", "temporal_frames=4"]) == 2
 
 
+def test_fine_tune_adds_the_head_network(tmp_path, bundled_data_dir):
+    """--init-from a four-limb checkpoint with --set ik_head=true: the limbs' networks as trained, a fifth
+    for the head that trains; the reverse (dropping a trained head network) is refused in one line."""
+    base, ft = tmp_path / "base", tmp_path / "ft"
+    common = ["--data", str(bundled_data_dir / "dataset-2"), "--files-limit", "4", "--cache-dir", str(tmp_path / "cache"),
+              "--val-windows", "16", "--batch-size", "16"]
+    assert main(common + ["--out", str(base), "--max-steps", "2"]) == 0
+    assert main(common + ["--out", str(ft), "--init-from", str(base), "--max-steps", "3", "--set", "ik_head=true"]) == 0
+    before, after = load_checkpoint(base), load_checkpoint(ft)
+    assert after.config.ik_head and len(after.ik.mlps) == 5 and len(before.ik.mlps) == 4
+    assert after.ik.mlps[4].net[-1].weight.abs().sum() > 0  # it trained (it started at zero)
+    assert main(common + ["--out", str(tmp_path / "drop"), "--init-from", str(ft), "--max-steps", "1",
+                          "--set", "ik_head=false"]) == 2
+
+
 def test_consecutive_windows_are_the_daemons_successive_windows(walk_file):
     import numpy as np
 
