@@ -15,7 +15,7 @@ import torch
 from export.bench import count_macs
 from export.graphs import RealtimeGraph, StaticGraph, VectorIK
 from export.metadata import metadata_for, read_metadata
-from export.onnx_export import export_model
+from export.onnx_export import export_model, export_network
 from export.parity import synthetic_windows, synthetic_world_windows
 from export.reference import EagerReference, prepare
 from export.tick_graph import BlendBack, PhaseFront
@@ -270,7 +270,7 @@ def _count_nodes(graph) -> int:
                for n in graph.node)
 
 
-def test_files_pass_the_checker_and_are_self_contained(onnx_model):
+def test_files_pass_the_checker_and_are_self_contained(onnx_model, loaded, tmp_path):
     d = Path(onnx_model["dir"])
     for name in (mm.REALTIME_FILE, mm.STATIC_FILE):
         m = onnx.load(str(d / name))
@@ -284,8 +284,12 @@ def test_files_pass_the_checker_and_are_self_contained(onnx_model):
     reach = bool(read_metadata(d / mm.REALTIME_FILE).reach)
     assert len(net.graph.node) < 250  # a compact network: the IK is vectorised, not unrolled per joint
     # the tick's math around it: few nodes; the reach step (an If: the head's 3 Jacobi passes unrolled, 3 joints
-    # a pass in one step; 850 with the cyclic solve's 3 x 3 steps): < 645 (the tick graph 941 nodes, 21 Dec 2026)
-    assert _count_nodes(rt.graph) < len(net.graph.node) + 120 + (645 if reach else 0)
+    # a pass in one step; 850 with the cyclic solve's 3 x 3 steps): < 645 (755 nodes of math around the network,
+    # 21 and 22 Dec 2026). Counted against the network in the tick graph's own form (one group of K windows):
+    # the dynamic-batch file's shape ops differ from it with the network's layout (the head IK: 4 Reshapes more).
+    K = read_metadata(d / mm.REALTIME_FILE).phases
+    fixed = onnx.load(str(export_network(loaded, tmp_path / "network.onnx", phases=K, dynamic_batch=False)))
+    assert _count_nodes(rt.graph) - len(fixed.graph.node) < 120 + (645 if reach else 0)
     assert reach == any(n.op_type == "If" for n in rt.graph.node)  # every weight 0: the solve skipped
     assert [i.name for i in rt.graph.input][:3] == [mm.IN_WINDOW_POS, mm.IN_WINDOW_ROT, mm.IN_OFFSETS]
     assert [o.name for o in rt.graph.output] == [*(mm.REACH_TICK_OUTPUTS if reach else mm.TICK_OUTPUTS), mm.OUT_SIGN_ANCHOR]
