@@ -92,15 +92,19 @@ class ModelConfig:
         return cls(**kw)
 
 
-# What the fields added after the shipped model meant before they existed: the shipped
+# What the fields added after the model of 12 Dec meant before they existed: that
 # checkpoint was trained on the random split, without balancing, time warp or input noise.
 LEGACY: dict = {"split": "random", "val_styles": (), "balance": 0.0, "time_warp": 1.0, "noise_pos_cm": 0.0,
                 "noise_rot_deg": 0.0, "noise_bias_cm": 0.0, "noise_bias_deg": 0.0}
 
 # Capacity presets (sparseposer-train --capacity NAME; the architecture fields only).
-# "default" is the shipped model's network; "paper" the paper's channels and kernel.
+# "default" is ModelConfig()'s network (the model of 12 Dec); "shipped" the network of the
+# shipped model (model/runs/style_v8: medium, 256-wide IK MLPs and the head's IK network);
+# "paper" the paper's channels and kernel.
 CAPACITY: dict[str, dict] = {
     "default": {"enc_channels": (8, 16, 32), "kernel_size": 5, "fine_kernel_size": 3},
     "medium": {"enc_channels": (12, 24, 48), "kernel_size": 7, "fine_kernel_size": 5},
+    "shipped": {"enc_channels": (12, 24, 48), "kernel_size": 7, "fine_kernel_size": 5, "ik_hidden": 256,
+                "ik_head": True},
     "paper": {"enc_channels": (16, 32, 64), "kernel_size": 15, "fine_kernel_size": 15},
 }

@@ -305,8 +305,10 @@ def test_mac_count_sees_the_last_frame_trimming(onnx_model, loaded):
     K = read_metadata(path).phases  # one call runs K phase windows
     last = RealtimeGraph(loaded.generator, loaded.ik, loaded.norm, last_only=True, phases=K).conv_macs()
     full = RealtimeGraph(loaded.generator, loaded.ik, loaded.norm, last_only=False, phases=K).conv_macs()
-    # the graph's count = the planned convolutions + a little (upsampling, IK MLPs, quaternion algebra)
-    assert K * last <= macs["dense"] < K * (last + 0.5e6)
+    # the graph's count = the planned convolutions + the IK MLPs (one multiply-add per weight, one frame)
+    # + a little (upsampling, quaternion algebra)
+    ik_weights = sum(p.numel() for p in loaded.ik.parameters())
+    assert K * (last + 0.5 * ik_weights) <= macs["dense"] < K * (last + ik_weights + 0.4e6)
     assert full > 3 * last
     assert macs["nonzero"] <= macs["dense"]
 
@@ -336,16 +338,22 @@ def test_head_network_exports_at_parity(loaded, tmp_path):
     """``ik_head`` (ours): a fifth IK network, run before the limbs, goes into the graphs at parity with torch."""
     import dataclasses
 
-    from model.ik import with_head_network
+    from model.ik import LIMB_NAMES, with_head_network
 
+    # the shipped model's four limb networks alone (it has a head network of its own)
+    limbs_cfg = dataclasses.replace(loaded.config, ik_head=False)
+    limbs_ik = LearnedIK(limbs_cfg, loaded.ik.parents)
+    limbs_ik.load_state_dict({k: v for k, v in loaded.ik.state_dict().items()
+                              if not k.startswith(f"mlps.{len(LIMB_NAMES)}.")})
+    limbs = dataclasses.replace(loaded, config=limbs_cfg, ik=limbs_ik.eval())
     cfg = dataclasses.replace(loaded.config, ik_head=True)
-    ik = with_head_network(loaded.ik, cfg).eval()
+    ik = with_head_network(limbs_ik, cfg).eval()
     with torch.no_grad():
         ik.mlps[4].net[-1].weight.normal_(0.0, 0.02)  # a head network that turns the spine
     head = dataclasses.replace(loaded, config=cfg, ik=ik)
     res = export_model(head, tmp_path, phases=1, reach=False)
     assert res.parity["realtime"] <= 1e-4
-    rec, plain = Reconstructor(head, phases=1), Reconstructor(loaded, phases=1)
+    rec, plain = Reconstructor(head, phases=1), Reconstructor(limbs, phases=1)
     sp, sr, offsets = synthetic_world_windows(loaded.config.window, 1)
     eng = OnnxPoseEngine(tmp_path)
     eng.set_skeleton(offsets)

@@ -164,17 +164,19 @@ def test_untrained_ik_is_identity_and_fk_matches_targets(sampler, batch):
     assert loss_dq(t["qn"], t["qn"]) == 0
 
 
-def test_the_default_config_builds_the_shipped_network(onnx_model):
-    """New runs may change the levers, never the network the shipped checkpoint holds."""
+def test_the_shipped_preset_builds_the_shipped_network(onnx_model):
+    """`--capacity shipped` is the network the shipped checkpoint holds (the levers may change, the
+    architecture fields may not), and ModelConfig() is still the `default` preset."""
     from model.checkpoint import load_checkpoint
     from model.config import CAPACITY
 
     ck = load_checkpoint(onnx_model["checkpoint"])
-    cfg = ModelConfig()
+    cfg = ModelConfig(**CAPACITY["shipped"])
     for fresh, shipped in ((Generator(cfg), ck.generator), (LearnedIK(cfg), ck.ik)):
         assert {k: v.shape for k, v in fresh.state_dict().items()} == {
             k: v.shape for k, v in shipped.state_dict().items()}
-    assert {k: getattr(cfg, k) for k in CAPACITY["default"]} == CAPACITY["default"]
+    assert {k: getattr(ck.config, k) for k in CAPACITY["shipped"]} == CAPACITY["shipped"]
+    assert {k: getattr(ModelConfig(), k) for k in CAPACITY["default"]} == CAPACITY["default"]
 
 
 def test_capacity_presets_up_to_the_papers_network(batch):

@@ -116,7 +116,9 @@ def test_blend():
 
 def test_ensemble_lowers_the_shipped_models_jitter_on_real_mocap(data_dir):
     """On validation clips, three phases against the paper's plain inference: less jerk, no
-    worse positions (the numbers over the whole split are in model/default/report/)."""
+    worse positions (the numbers over the whole split are in model/default/report/). How much less
+    depends on the model: the model of 12 Dec -14 % on the random split; style_v8, whose head network
+    already steadies the pose, -2.6 % there and -2.2 % on these four clips (3.78 against 3.87)."""
     from model import evaluate as ev
     from model import metrics
     from model.inference import Reconstructor
@@ -134,5 +136,5 @@ def test_ensemble_lowers_the_shipped_models_jitter_on_real_mocap(data_dir):
     one, three = metrics.aggregate(res[1]), metrics.aggregate(res[3])
     print(f"\nphases 1: jitter {one['jitter']['mean']:.2f}, pos {one['pos_cm']['mean']:.3f} cm; "
           f"phases 3: jitter {three['jitter']['mean']:.2f}, pos {three['pos_cm']['mean']:.3f} cm")
-    assert three["jitter"]["mean"] < 0.92 * one["jitter"]["mean"]
+    assert three["jitter"]["mean"] < 0.99 * one["jitter"]["mean"]
     assert three["pos_cm"]["mean"] <= one["pos_cm"]["mean"] * 1.02
