@@ -41,7 +41,7 @@ class ModelConfig:
     dropout_prob: float = 0.15  # sampler's simulated tracking loss (a frozen sensor per window)
     stride: int = 8  # window stride over the training motions
     # Validation split (model/split.py): "style" holds the val_styles out of training whole;
-    # "random" is 10 % by file name (the shipped model's split).
+    # "random" is 10 % by file name (the split of the model of 12 Dec).
     split: str = "style"
     val_styles: tuple[str, ...] = DEFAULT_VAL_STYLES
     # Levers for motion the model has not seen (model/README.md, the lever table).

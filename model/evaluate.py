@@ -321,7 +321,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "shared data); with --split, only the validation part of these files")
     p.add_argument("--split", choices=SPLITS, default=None,
                    help="evaluate the validation files of this split: 'style' (whole styles held out, --val-styles) "
-                        "or 'random' (the shipped model's split); default: the model's own split")
+                        "or 'random' (the model of 12 Dec's split); default: the model's own split")
     p.add_argument("--val-styles", default=None, metavar="LIST",
                    help="held-out styles of the style split, e.g. dataset-1_old,dataset-2_elderly "
                         f"(default: the model's, else {','.join(DEFAULT_VAL_STYLES)})")

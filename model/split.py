@@ -1,4 +1,5 @@
-"""Train/validation splits: random by file name (the shipped model's), or whole styles held out.
+"""Train/validation splits: random by file name (the model of 12 Dec's), or whole styles held out (the shipped
+model's, style_v8).
 
 The Bandai Namco files are named ``dataset-N_<content>_<style>_<id>.bvh[.gz]``; a style is
 written as in the dataset's ``style_label.txt``: ``dataset-1_old``. The style-held-out split
@@ -121,7 +122,7 @@ class Split:
 
 def make_split(files: list[Path], kind: str, styles: tuple[str, ...] = DEFAULT_VAL_STYLES) -> Split:
     """The train/validation split of ``files``: ``style`` (whole styles held out) or ``random``
-    (10 % by a hash of the file name: the shipped model's split, reproducible)."""
+    (10 % by a hash of the file name: the split of the model of 12 Dec, reproducible)."""
     files = [Path(f) for f in files]
     if kind == "random":
         tr, va = split_files(files)

@@ -82,13 +82,14 @@ def build_parser() -> argparse.ArgumentParser:
                     help="override a ModelConfig field on a fresh run, e.g. --set enc_channels=12,24,48")
     ap.add_argument("--split", choices=SPLITS, default=None,
                     help="validation split of a fresh run: 'style' (default: the --val-styles held out of training "
-                         "whole) or 'random' (10%% by file name, the shipped model's)")
+                         "whole) or 'random' (10%% by file name, the model of 12 Dec's)")
     ap.add_argument("--val-styles", default=None, metavar="LIST",
                     help="held-out styles of the style split (default dataset-1_old,dataset-1_chimpira,"
                          "dataset-2_elderly; see model/split.py)")
     ap.add_argument("--capacity", choices=sorted(CAPACITY), default=None,
-                    help="network size preset of a fresh run (default: 'default', the shipped network; 'paper': "
-                         "the paper's channels 16,32,64 and kernel 15); --set overrides single fields")
+                    help="network size preset of a fresh run (default: 'default', the network of 12 Dec; 'shipped': "
+                         "the shipped model's; 'paper': the paper's channels 16,32,64 and kernel 15); --set overrides "
+                         "single fields")
     ap.add_argument("--device", default="auto", help="auto (CUDA when there is one), cpu or cuda")
     ap.add_argument("--threads", type=int, default=2, help="torch intra-op threads (per process under torchrun)")
     ap.add_argument("--cache-dir", default=str(REPO_ROOT / ".cache"))

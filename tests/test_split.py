@@ -52,16 +52,20 @@ def test_the_held_out_styles_of_the_shared_data(data_dir):
     assert len(s.train) + len(s.val) == len(files)
 
 
-def test_the_random_split_is_the_shipped_models(data_dir, onnx_model):
+def test_the_style_split_is_the_shipped_models(data_dir, onnx_model):
+    """The shipped model (style_v8) trained on the default style split: its held-out numbers are on
+    exactly these files. The random split is the model of 12 Dec's, reproduced to its hash."""
     from model.checkpoint import load_checkpoint
 
     files = list_bvh_files(data_dir)
-    r = make_split(files, "random")
+    s = make_split(files, "style")
     ck = load_checkpoint(onnx_model["checkpoint"])
-    assert r.hash == ck.split_hash  # the split of its numbers, reproduced
+    assert s.hash == ck.split_hash  # the split of its numbers, reproduced
+    assert ck.config.split == "style" and tuple(ck.config.val_styles) == DEFAULT_VAL_STYLES
+    assert (len(s.train), len(s.val)) == (ck.raw["split"]["n_train_files"], ck.raw["n_val_files"])
+    r = make_split(files, "random")
     assert (r.train, r.val) == split_files(files)
-    assert ck.config.split == "random" and ck.config.val_styles == ()  # older than the option
-    assert len(r.val) == ck.raw["n_val_files"]
+    assert r.hash == "fc507f889437676f"  # the model of 12 Dec's split (git show bb91eaa:model/default/checkpoint.pt)
 
 
 def test_config_keeps_the_split_and_the_levers():
