@@ -33,6 +33,7 @@ import torch.nn as nn
 
 from export.tick_graph import product_matrices
 from tracker_daemon.engines.reach import (
+    HEAD_PASSES,
     HEAD_SOLVE,
     JOINTS_OF_SENSOR,
     POLE_MIX,
@@ -109,7 +110,7 @@ class ReachGraph(nn.Module):
     ``ReachStep(offsets, legs=, head_passes=, twist_share=, shoulder_turn_deg=, pole_mix=).solve(local, target_pos[0], target_pos,
     target_rot, weight)``."""
 
-    def __init__(self, legs: bool = True, head_passes: int = 3, twist_share: float = 0.5,
+    def __init__(self, legs: bool = True, head_passes: int = HEAD_PASSES, twist_share: float = 0.5,
                  shoulder_turn_deg: float = 20.0, pole_mix: float = POLE_MIX, head_solve: str = HEAD_SOLVE,
                  spine_share=SPINE_SHARE) -> None:
         super().__init__()
@@ -117,7 +118,13 @@ class ReachGraph(nn.Module):
             raise ValueError(f"reach graph: head_solve {head_solve!r}: only {HEAD_SOLVE!r} is built")
         self.legs, self.head_passes, self.twist_share = bool(legs), int(head_passes), float(twist_share)
         self.shoulder_most = float(np.radians(shoulder_turn_deg))
+        # the ramp's constants as tensors: a Python float read inside torch.cond's branch turns symbolic
+        # when eager torch.cond compiles it again for another setting
+        most = max(self.shoulder_most, 1e-12)
+        self.register_buffer("half_most", _f64([[0.5 * most]]))
+        self.register_buffer("gain_per_most", _f64([[SHOULDER_GAIN / most]]))
         self.pole_mix = float(pole_mix)
+        self.mixing = self.pole_mix > 0  # (a bool: torch.cond's branch reads it; a float there turns symbolic)
         mats = product_matrices()
         for k, v in mats.items():
             self.register_buffer(k, _f64(v))
@@ -130,6 +137,8 @@ class ReachGraph(nn.Module):
         # two_bone_ik's 1e-9 m short of straight, as a (1, 1) tensor: the exporter's optimiser drops a
         # scalar added or subtracted below 1e-8 as "x + 0" (onnxscript's no-op rules match with tolerance)
         self.register_buffer("straight_slack", _f64([[1e-9]]))
+        # a nanometre inside the reach still runs the clavicles' turn (the numpy step's own test is phi > psi)
+        self.register_buffer("reach_slack", _f64([[-1e-9]]))
         # head: the spine chain's FK (offsets of Spine, Chest, Neck, Head; positions as a running sum),
         # then per pass the three joints' shares of their aims and the bones' running sum
         self.spine = list(SPINE)
@@ -334,17 +343,13 @@ class ReachGraph(nn.Module):
         if self.shoulder_most > 0:
             # the clavicle's world turn (identity for the legs: their "shoulder" row is the root), folded into
             # the first swing: the upper arm's joint and the elbow's direction are turned, the rest follows
-            # from swing1 * turn
-            s = P[self.depth - 4]
-            turn, on = self._shoulder_turn(s, a, target, (l1 + l2) * SHOULDER_REACH)
-            moved = [a - s, pole] + ([bend] if mixing else [])
-            turned, pole, *rest = torch.split(self.rotate(torch.cat([turn] * len(moved), dim=0),
-                                                          torch.cat(moved, dim=0)), [n] * len(moved), dim=0)
-            bend = rest[0] if mixing else pole
-            a = s + turned
-            g0 = self.mul(turn, g0)
-            # (a product of unit quaternions: unit to 1e-16, as the numpy step's normalised one)
-            shoulder = torch.where(on[:na], self.mul(G[-5], g0, sa="sa_conj")[:na], shoulder)
+            # from swing1 * turn. Only a controller beyond its arm's reach turns a clavicle (the numpy step's
+            # phi > psi is overshoot > 0), so the turn's nodes sit in an ONNX If that most ticks skip.
+            reach = (l1 + l2) * SHOULDER_REACH
+            beyond = (torch.linalg.vector_norm(target - a, dim=-1, keepdim=True) - reach > self.reach_slack) & self.is_arm
+            a, pole, bend, g0, shoulder, turn = torch.cond(
+                torch.any(beyond), self._turn_shoulders, self._keep_shoulders,
+                (P, target, reach, pole, bend, g0, shoulder, G[-5]))  # (operands may not alias: P, not its rows)
         u1, u2 = self._two_bone(a, target, l1, l2, bend)
         swing1 = self.between(pole, u1)
         if self.shoulder_most > 0:
@@ -363,6 +368,29 @@ class ReachGraph(nn.Module):
         # (numpy normalises each product on the way; products of unit quaternions stay unit to 1e-16)
         return torch.cat([self.normalize(torch.cat([upper, lower, end, toes], dim=0)), shoulder], dim=0)
 
+    def _turn_shoulders(self, P, target, reach, pole, bend, g0, shoulder, g_chest):
+        """The clavicles' turns applied: the limbs' chains' joint positions P (depth, n, 3), wrist targets,
+        reach (n, 1), the poles, the upper arms' parents' world rotations g0, the network's shoulder rotations
+        (arms) and the chest's world rotation -> (upper-arm joints, pole, bend, g0, shoulder, turn) turned."""
+        s, a = P[self.depth - 4], P[self.depth - 3]  # shoulder and upper-arm joints
+        n = a.shape[0]
+        turn, on = self._shoulder_turn(s, a, target, reach)
+        mixing = self.mixing
+        moved = [a - s, pole] + ([bend] if mixing else [])
+        turned, pole, *rest = torch.split(self.rotate(torch.cat([turn] * len(moved), dim=0),
+                                                      torch.cat(moved, dim=0)), [n] * len(moved), dim=0)
+        bend = rest[0] if mixing else pole
+        g0 = self.mul(turn, g0)
+        # (a product of unit quaternions: unit to 1e-16, as the numpy step's normalised one)
+        shoulder = torch.where(on[: self.n_arms], self.mul(g_chest, g0, sa="sa_conj")[: self.n_arms], shoulder)
+        # (torch.cond's outputs may not alias each other: the split's parts are views of one tensor)
+        return s + turned, pole.clone(), bend.clone(), g0, shoulder, turn
+
+    def _keep_shoulders(self, P, target, reach, pole, bend, g0, shoulder, g_chest):
+        """No controller beyond its arm's reach: everything as it was, and identity turns."""
+        a = P[self.depth - 3]
+        return a.clone(), pole.clone(), bend.clone(), g0.clone(), shoulder.clone(), self.identity.expand(a.shape[0], 4).clone()
+
     def _shoulder_turn(self, s, a, target, reach) -> tuple[torch.Tensor, torch.Tensor]:
         """``reach.shoulder_turn`` on the limbs (the legs never turn): shoulder joints, upper-arm joints,
         wrist targets (n, 3), reach (n, 1) -> the world turns (n, 4) (identity where none) and where there
@@ -380,8 +408,7 @@ class ReachGraph(nn.Module):
         phi, psi = torch.split(_atan(torch.cat([n / (ct + dot), torch.sqrt((1.0 - x) / (1.0 + x))], dim=-1)),
                                [1, 1], dim=-1)  # (halves of the angles: the turn's quaternion wants half of it)
         overshoot = torch.linalg.vector_norm(target - a, dim=-1, keepdim=True) - reach
-        most = self.shoulder_most
-        ramp = (0.5 * most) * torch.tanh(overshoot * (SHOULDER_GAIN / most) / c)  # (half the ramp)
+        ramp = self.half_most * torch.tanh(overshoot * self.gain_per_most / c)  # (half the ramp)
         on = (n > SHOULDER_PLANE * ct) & (phi > psi) & self.is_arm
         half = torch.where(on, torch.minimum(phi - psi, ramp), torch.zeros_like(phi))
         turn = torch.cat([torch.cos(half), torch.sin(half) * normal / torch.clamp_min(n, 1e-300)], dim=-1)

@@ -59,6 +59,9 @@ SPINE = (J["Spine"], J["Chest"], J["Neck"])
 # of its aim each takes, per pass (damped: the three turn at once, and a shared aim would overshoot); more
 # on the lower spine: chosen on tuning logs of training styles (benchmarks/e2e.md, 21 Dec, fifth session)
 SPINE_SHARE = (0.4, 0.3, 0.2)
+# three passes: one lands the head 0.3 mm further on the tuning logs of training styles, but 6.0 mm against
+# 2.4 (mean of 30 random bent poses) where the spine is far off; each pass is ~60 graph nodes (benchmarks/e2e.md)
+HEAD_PASSES = 3
 HEAD_SOLVE = "jacobi"  # in the settings: a graph exported with the cyclic solve (before 21 Dec) has none
 # the shoulder turns until the arm reaches at this much of its length: a straight arm has no elbow to keep
 # the network's swivel with, and two_bone_ik solves it bent by a fraction of a millimetre
@@ -109,7 +112,7 @@ class ReachStep:
     offsets: np.ndarray  # (J, 3) the calibrated user's skeleton
     ease_frames: int = 10
     legs: bool = True  # also the legs (False: arms and head only)
-    head_passes: int = 3  # damped Jacobi passes over the spine (more: closer, and dearer)
+    head_passes: int = HEAD_PASSES  # damped Jacobi passes over the spine (more: closer, and dearer)
     twist_share: float = 0.5  # of the hand's twist about the forearm, the forearm's part (0: all at the wrist)
     shoulder_turn_deg: float = 20.0  # the most a clavicle turns for a controller out of the arm's reach (0: never)
     # metres of the IK baseline's elbow direction added to the network's elbow as the arm's pole: where the
