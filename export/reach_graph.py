@@ -35,7 +35,6 @@ from export.tick_graph import product_matrices
 from tracker_daemon.engines.reach import (
     HEAD_PASSES,
     HEAD_SOLVE,
-    HEAD_TOLERANCE,
     JOINTS_OF_SENSOR,
     POLE_MIX,
     SHOULDER_GAIN,
@@ -99,11 +98,6 @@ def _unreached(local: torch.Tensor, *_: torch.Tensor) -> torch.Tensor:
     return local.to(torch.float64).clone()
 
 
-def _as_they_are(P: torch.Tensor, R: torch.Tensor, _tp: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The head's If when it is on target after one pass: the spine as it is."""
-    return P.clone(), R.clone()
-
-
 def _the_second(_a: torch.Tensor, b: torch.Tensor, _t: torch.Tensor) -> torch.Tensor:
     """The easing's If when every weight is 1: the solved rotations as they are."""
     return b.clone()
@@ -123,7 +117,7 @@ class ReachGraph(nn.Module):
 
     def __init__(self, legs: bool = True, head_passes: int = HEAD_PASSES, twist_share: float = 0.5,
                  shoulder_turn_deg: float = 20.0, pole_mix: float = POLE_MIX, head_solve: str = HEAD_SOLVE,
-                 spine_share=SPINE_SHARE, head_tolerance: float = HEAD_TOLERANCE) -> None:
+                 spine_share=SPINE_SHARE) -> None:
         super().__init__()
         if head_solve != HEAD_SOLVE:
             raise ValueError(f"reach graph: head_solve {head_solve!r}: only {HEAD_SOLVE!r} is built")
@@ -157,7 +151,6 @@ class ReachGraph(nn.Module):
         self.register_buffer("spine_rows", _long(spine_rows))
         self.register_buffer("tri4", _f64(np.tril(np.ones((4, 4)))))
         self.register_buffer("tri3", _f64(np.tril(np.ones((3, 3)))))
-        self.register_buffer("head_tolerance", _f64([[head_tolerance]]))
         self.register_buffer("spine_share", _f64(np.reshape(np.asarray(spine_share, dtype=float), (len(SPINE), 1))))
         # limbs, arms first, each as its chain from the hips (a leg's padded in front with identity
         # joints without offsets); the spine's joints read from the eased spine (rows J+1..)
@@ -314,11 +307,8 @@ class ReachGraph(nn.Module):
         # each joint's offset turned by its parent's world rotation, summed up the chain
         steps = self.rotate(torch.cat([r0, R], dim=0), o[self.spine_rows])
         P = root + torch.matmul(self.tri4, steps)  # (4, 3): S, C, N, H
-        if self.head_passes > 0:  # Jacobi: the three aims from one pose (reach.ReachStep._head)
+        for _ in range(self.head_passes):  # Jacobi: the three aims from one pose (reach.ReachStep._head)
             P, R = self._head_pass(P, R, tp)
-        if self.head_passes > 1:  # the others only for a head still off its target (an ONNX If most ticks skip)
-            far = torch.linalg.vector_norm(P[3:4] - tp) > self.head_tolerance[0, 0]
-            P, R = torch.cond(far, self._more_head_passes, _as_they_are, (P, R, tp))
         parents = torch.cat([r0, R], dim=0)  # Hips, S, C, N
         children = torch.cat([R, tq], dim=0)  # S, C, N, the headset's joint
         return self.normalize(self.mul(parents, children, sa="sa_conj"))
@@ -332,11 +322,6 @@ class ReachGraph(nn.Module):
         below = torch.cat([turn[0:1], t01, self.mul(t01, turn[2:3])], dim=0)  # each bone's turns below it
         P = torch.cat([P[0:1], P[0:1] + torch.matmul(self.tri3, self.rotate(below, P[1:4] - pivots))], dim=0)
         return P, self.mul(below, R)
-
-    def _more_head_passes(self, P, R, tp) -> tuple[torch.Tensor, torch.Tensor]:
-        for _ in range(self.head_passes - 1):
-            P, R = self._head_pass(P, R, tp)
-        return P, R
 
     def _limbs(self, raw, net, spine, root, tp, tq, o) -> torch.Tensor:
         """The limbs' solved rotations: uppers (4), lowers (4), ends (4), the legs' toes (2), the arms'

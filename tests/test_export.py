@@ -270,6 +270,12 @@ def _count_nodes(graph) -> int:
                for n in graph.node)
 
 
+def _count_ops(graph, op_type: str) -> int:
+    """Nodes of one type in a graph and its subgraphs."""
+    return sum((n.op_type == op_type) + sum(_count_ops(a.g, op_type) for a in n.attribute
+                                            if a.type == onnx.AttributeProto.GRAPH) for n in graph.node)
+
+
 def test_files_pass_the_checker_and_are_self_contained(onnx_model, loaded, tmp_path):
     d = Path(onnx_model["dir"])
     for name in (mm.REALTIME_FILE, mm.STATIC_FILE):
@@ -289,7 +295,11 @@ def test_files_pass_the_checker_and_are_self_contained(onnx_model, loaded, tmp_p
     # the dynamic-batch file's shape ops differ from it with the network's layout (the head IK: 4 Reshapes more).
     K = read_metadata(d / mm.REALTIME_FILE).phases
     fixed = onnx.load(str(export_network(loaded, tmp_path / "network.onnx", phases=K, dynamic_batch=False)))
-    assert _count_nodes(rt.graph) - len(fixed.graph.node) < 120 + (645 if reach else 0)
+    # every branch counted: the reach's Ifs hold nodes a usual tick skips (the shoulder turn and the easing
+    # slerps)
+    assert _count_nodes(rt.graph) - len(fixed.graph.node) < 120 + (680 if reach else 0)
+    if reach:  # the solve's If (every weight 0), and inside it the shoulder turn's and the two easings'
+        assert _count_ops(rt.graph, "If") == 4
     assert reach == any(n.op_type == "If" for n in rt.graph.node)  # every weight 0: the solve skipped
     assert [i.name for i in rt.graph.input][:3] == [mm.IN_WINDOW_POS, mm.IN_WINDOW_ROT, mm.IN_OFFSETS]
     assert [o.name for o in rt.graph.output] == [*(mm.REACH_TICK_OUTPUTS if reach else mm.TICK_OUTPUTS), mm.OUT_SIGN_ANCHOR]
@@ -306,9 +316,9 @@ def test_mac_count_sees_the_last_frame_trimming(onnx_model, loaded):
     last = RealtimeGraph(loaded.generator, loaded.ik, loaded.norm, last_only=True, phases=K).conv_macs()
     full = RealtimeGraph(loaded.generator, loaded.ik, loaded.norm, last_only=False, phases=K).conv_macs()
     # the graph's count = the planned convolutions + the IK MLPs (one multiply-add per weight, one frame)
-    # + a little (upsampling, quaternion algebra)
+    # + a little per phase (upsampling, quaternion algebra) + the reach step's and the smoothing's, once a tick
     ik_weights = sum(p.numel() for p in loaded.ik.parameters())
-    assert K * (last + 0.5 * ik_weights) <= macs["dense"] < K * (last + ik_weights + 0.4e6)
+    assert K * (last + 0.5 * ik_weights) <= macs["dense"] < K * (last + ik_weights + 0.4e6) + 0.1e6
     assert full > 3 * last
     assert macs["nonzero"] <= macs["dense"]
 

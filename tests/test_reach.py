@@ -55,29 +55,6 @@ def test_tracked_end_effectors_land_on_their_targets_in_position_and_rotation():
         np.testing.assert_allclose(np.linalg.norm(out, axis=-1), 1.0, atol=1e-9)
 
 
-def test_the_heads_later_passes_run_only_while_it_is_off_its_target():
-    head = list(SPARSE_JOINTS).index(J["Head"])
-    ones = np.ones(6)
-    for seed in range(3):
-        net = _pose(seed)
-        # far: every joint nudged, the head centimetres off after one pass -> all three passes
-        tp, tq = _targets(net, 0.08, seed + 100)
-        step = ReachStep(REFERENCE_OFFSETS)
-        one = ReachStep(REFERENCE_OFFSETS, head_passes=1).solve(net, ROOT, tp, tq, ones)
-        pos1 = forward_kinematics_frame(one, ROOT, REFERENCE_OFFSETS)[0]
-        assert np.linalg.norm(pos1[J["Head"]] - tp[head]) > step.head_tolerance
-        np.testing.assert_array_equal(step.solve(net, ROOT, tp, tq, ones),
-                                      ReachStep(REFERENCE_OFFSETS, head_tolerance=0.0).solve(net, ROOT, tp, tq, ones))
-        # near: the headset 1.5 mm from the network's head -> one pass lands it within 2 mm, and it stops there
-        pos, rot = forward_kinematics_frame(net, ROOT, REFERENCE_OFFSETS)
-        tp[head] = pos[J["Head"]] + np.array([0.0015, 0.0, 0.0])
-        got = step.solve(net, ROOT, tp, tq, ones)
-        np.testing.assert_array_equal(got, ReachStep(REFERENCE_OFFSETS, head_passes=1).solve(net, ROOT, tp, tq, ones))
-        assert not np.array_equal(got, ReachStep(REFERENCE_OFFSETS, head_tolerance=0.0).solve(net, ROOT, tp, tq, ones))
-        p = forward_kinematics_frame(got, ROOT, REFERENCE_OFFSETS)[0]
-        assert np.linalg.norm(p[J["Head"]] - tp[head]) < step.head_tolerance
-
-
 def test_it_moves_only_the_limbs_of_tracking_devices():
     net = _pose(7)
     tp, tq = _targets(net, 0.1, 8)
@@ -184,7 +161,7 @@ def test_apply_is_the_weights_update_then_the_solve():
         np.testing.assert_array_equal(w, a.weight)
         np.testing.assert_array_equal(b.solve(net, ROOT, tp, tq, w), want)
     assert b.solve(net, ROOT, tp, tq, np.zeros(6)) is net  # nothing to do: the network's pose itself
-    assert a.settings() == {"legs": True, "head_passes": 3, "head_solve": "jacobi", "head_tolerance": 0.002, "spine_share": [0.4, 0.3, 0.2],
+    assert a.settings() == {"legs": True, "head_passes": 3, "head_solve": "jacobi", "spine_share": [0.4, 0.3, 0.2],
                             "twist_share": 0.5, "shoulder_turn_deg": 20.0, "pole_mix": 0.05}
 
 

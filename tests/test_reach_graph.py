@@ -145,8 +145,7 @@ def test_out_of_reach_and_degenerate_targets_agree_with_numpy(reach_session):
     assert abs(np.linalg.norm(p[J["LeftHand"]] - p[J["LeftUpperArm"]]) - arm) < 1e-6  # straight, 1 nm short
 
 
-@pytest.mark.parametrize("settings", [{"legs": False}, {"twist_share": 0.0}, {"head_passes": 1}, {"head_tolerance": 0.0},
-                                      {"head_tolerance": 0.05},
+@pytest.mark.parametrize("settings", [{"legs": False}, {"twist_share": 0.0}, {"head_passes": 1},
                                       {"shoulder_turn_deg": 0.0}, {"shoulder_turn_deg": 35.0},
                                       {"pole_mix": 0.0}, {"pole_mix": 0.2}])
 def test_other_settings_are_the_numpy_steps_too(settings):

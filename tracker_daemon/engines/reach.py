@@ -62,10 +62,6 @@ SPINE_SHARE = (0.4, 0.3, 0.2)
 # three passes: one lands the head 0.3 mm further on the tuning logs of training styles, but 6.0 mm against
 # 2.4 (mean of 30 random bent poses) where the spine is far off; each pass is ~60 graph nodes (benchmarks/e2e.md)
 HEAD_PASSES = 3
-# the passes after the first run only while the head is further than this from the headset's joint (metres):
-# on the tuning logs 95 % of ticks land within 2 mm in one pass, and the graph's If then skips the other two
-# (joint error 0.7570 -> 0.7556 cm, jitter 7.877 -> 7.880; 1 mm: 55 %, jitter 7.906; benchmarks/e2e.md)
-HEAD_TOLERANCE = 0.002
 HEAD_SOLVE = "jacobi"  # in the settings: a graph exported with the cyclic solve (before 21 Dec) has none
 # the shoulder turns until the arm reaches at this much of its length: a straight arm has no elbow to keep
 # the network's swivel with, and two_bone_ik solves it bent by a fraction of a millimetre
@@ -117,7 +113,6 @@ class ReachStep:
     ease_frames: int = 10
     legs: bool = True  # also the legs (False: arms and head only)
     head_passes: int = HEAD_PASSES  # damped Jacobi passes over the spine (more: closer, and dearer)
-    head_tolerance: float = HEAD_TOLERANCE  # metres: within it after the first pass, the others are skipped (0: never)
     twist_share: float = 0.5  # of the hand's twist about the forearm, the forearm's part (0: all at the wrist)
     shoulder_turn_deg: float = 20.0  # the most a clavicle turns for a controller out of the arm's reach (0: never)
     # metres of the IK baseline's elbow direction added to the network's elbow as the arm's pole: where the
@@ -132,7 +127,6 @@ class ReachStep:
     def settings(self) -> dict:
         """What the solve depends on besides the skeleton (an engine's graph must solve with the same)."""
         return {"legs": bool(self.legs), "head_passes": int(self.head_passes), "head_solve": HEAD_SOLVE,
-                "head_tolerance": float(self.head_tolerance),
                 "spine_share": [float(x) for x in SPINE_SHARE], "twist_share": float(self.twist_share),
                 "shoulder_turn_deg": float(self.shoulder_turn_deg), "pole_mix": float(self.pole_mix)}
 
@@ -186,9 +180,7 @@ class ReachStep:
         p = pos[list((*SPINE, J["Head"]))]  # (4, 3) Spine, Chest, Neck, Head
         r = rot[list(SPINE)]  # (3, 4) their world rotations
         share = np.asarray(SPINE_SHARE, dtype=float)
-        for k in range(self.head_passes):
-            if k == 1 and np.linalg.norm(p[3] - tp) <= self.head_tolerance:
-                break  # close enough after one pass (the graph's If skips the others the same way)
+        for _ in range(self.head_passes):
             a, b = p[3] - p[:3], tp - p[:3]
             ok = (np.einsum("ij,ij->i", a, a) >= 1e-12) & (np.einsum("ij,ij->i", b, b) >= 1e-12)
             turn = quat.identity((3,))
