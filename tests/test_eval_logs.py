@@ -31,9 +31,10 @@ def test_the_chain_is_scored_on_a_log_and_the_product_beats_the_ik_engine():
 
 @pytest.mark.xfail(strict=True, reason=(
     "with style_v8 (22 Dec 2026) the leg's reach costs more at the knees than it gives at the toes on this "
-    "log: knees 1.45/2.24 cm -> 2.34/3.09, toes 0.92/1.30 -> 0.31/0.71, mean 0.919 -> 0.929 cm. The ankle "
-    "target (the tracker's toes less the network's toe bend) is 1.2-1.8 cm off, and a nearly straight "
-    "leg's knee follows it. On the six held-out e2e runs the reach still lowers the mean (1.085 -> 0.995)"))
+    "log: knees 1.45/2.24 cm -> 2.34/3.09, toes 0.92/1.30 -> 0.31/0.71, mean 0.919 -> 0.929 cm (at one "
+    "phase, as shipped since 22 Dec: 0.936 -> 0.946). The ankle target (the tracker's toes less the "
+    "network's toe bend) is 1.2-1.8 cm off, and a nearly straight leg's knee follows it. On the six "
+    "held-out e2e runs the reach still lowers the mean (1.091 -> 0.999)"))
 def test_the_reach_step_lowers_the_mean_joint_error_on_the_walk_log():
     on, off = score_log(WALK, "onnx"), score_log(WALK, "onnx", reach=False)
     assert off.values["joint_cm"] > on.values["joint_cm"]
