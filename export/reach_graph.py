@@ -18,9 +18,10 @@ The same arithmetic as the numpy step, in float64, with its branches as selectio
   every weight 0 the solve is skipped altogether (``torch.cond``: an ONNX If).
 
 Quaternion products are the MatMul forms of ``export/tick_graph.py`` (same-shape operands, or a
-single row against a few). What it costs is onnxruntime's per-node overhead on its ~630 tiny
-nodes (the head's Jacobi passes about 60 each; the cyclic solve before them was 128 a pass, 384 of
-845). Two traps of the
+single row against a few). What it costs is onnxruntime's per-node overhead on its tiny nodes:
+about 510 on a usual tick, of ~640 in all, since the clavicle turn (a controller beyond its arm's
+reach) and the easing slerps (a device easing in or out) sit in ONNX Ifs; the head's Jacobi passes
+are about 60 each (the cyclic solve before them was 128 a pass). Two traps of the
 toolchain, kept out: onnxruntime's CPU kernels have no double Atan or Acos (:func:`_atan` is
 float32), and the exporter's optimiser drops a scalar below 1e-8 added to a tensor as "x + 0"
 (such constants are (1, 1) buffers).
@@ -334,7 +335,7 @@ class ReachGraph(nn.Module):
         G = [self.mul(r0, L[0])]
         for k in range(1, self.depth):
             G.append(self.mul(G[-1], L[k]))
-        mixing = self.pole_mix > 0  # one more step: the IK baseline's elbow direction, turned by the chest
+        mixing = self.mixing  # one more step: the IK baseline's elbow direction, turned by the chest
         rows = self.depth + mixing
         turns = [r0.expand(n, 4), *G[:-1]] + ([G[-5]] if mixing else [])
         steps = self.rotate(torch.cat(turns, dim=0), O).reshape(rows, n * 3)
