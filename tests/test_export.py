@@ -290,13 +290,13 @@ def test_files_pass_the_checker_and_are_self_contained(onnx_model, loaded, tmp_p
     reach = bool(read_metadata(d / mm.REALTIME_FILE).reach)
     assert len(net.graph.node) < 250  # a compact network: the IK is vectorised, not unrolled per joint
     # the tick's math around it: few nodes; the reach step (an If: the head's 3 Jacobi passes unrolled, 3 joints
-    # a pass in one step; 850 with the cyclic solve's 3 x 3 steps): < 645 (755 nodes of math around the network,
-    # 21 and 22 Dec 2026). Counted against the network in the tick graph's own form (one group of K windows):
-    # the dynamic-batch file's shape ops differ from it with the network's layout (the head IK: 4 Reshapes more).
+    # a pass in one step; 850 with the cyclic solve's 3 x 3 steps): < 680, every branch counted, the nodes a
+    # usual tick skips in the reach's own Ifs (the shoulder turn, the easing slerps) too (754 nodes of math around
+    # the network at one phase, 22 Dec 2026). Counted against the network in the tick graph's own form (one group
+    # of K windows): the dynamic-batch file's shape ops differ from it with the network's layout (the head IK: 4
+    # Reshapes more).
     K = read_metadata(d / mm.REALTIME_FILE).phases
     fixed = onnx.load(str(export_network(loaded, tmp_path / "network.onnx", phases=K, dynamic_batch=False)))
-    # every branch counted: the reach's Ifs hold nodes a usual tick skips (the shoulder turn and the easing
-    # slerps)
     assert _count_nodes(rt.graph) - len(fixed.graph.node) < 120 + (680 if reach else 0)
     if reach:  # the solve's If (every weight 0), and inside it the shoulder turn's and the two easings'
         assert _count_ops(rt.graph, "If") == 4
