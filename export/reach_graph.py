@@ -14,14 +14,18 @@ The same arithmetic as the numpy step, in float64, with its branches as selectio
   as the pole, the two swings, the hand on the controller's rotation or the toes on the foot
   tracker's (the foot turned with them), the forearm's share of the hand's twist (arms), and each limb's easing slerp;
 * the guards for degenerate vectors (a zero aim, opposite directions, a zero bone) are
-  ``torch.where``; a weight of 0 passes the network's rotations through untouched, and with
+  ``torch.where`` (opposite directions' inside an If); a weight of 0 passes the network's rotations through untouched, and with
   every weight 0 the solve is skipped altogether (``torch.cond``: an ONNX If).
 
 Quaternion products are the MatMul forms of ``export/tick_graph.py`` (same-shape operands, or a
-single row against a few). What it costs is onnxruntime's per-node overhead on its tiny nodes:
-about 510 on a usual tick, of ~640 in all, since the clavicle turn (a controller beyond its arm's
-reach) and the easing slerps (a device easing in or out) sit in ONNX Ifs; the head's Jacobi passes
-are about 60 each (the cyclic solve before them was 128 a pass). Two traps of the
+single row against a few). What it costs is onnxruntime's per-node overhead on its tiny nodes
+(0.4-0.8 us each; a batched 3 x 3 MatMul is 1.6 us, so rotation matrices do not pay: tried 22 Dec 2026):
+about 410 on a usual tick, of ~580 in all, since the clavicle turn (a controller beyond its arm's
+reach), the easing slerps (a device easing in or out) and the swings' guard for opposite directions
+sit in ONNX Ifs; the head's Jacobi passes are 48 nodes each (the bones and the target seen from the
+Spine joint, which they never move; the cyclic solve before them was 128 a pass). Where a product's
+result only feeds the next product, the constants of the two are one (``hamilton_sa``), and the
+right operands of a chain of products are taken at once. Two traps of the
 toolchain, kept out: onnxruntime's CPU kernels have no double Atan or Acos (:func:`_atan` is
 float32), and the exporter's optimiser drops a scalar below 1e-8 added to a tensor as "x + 0"
 (such constants are (1, 1) buffers).
@@ -99,6 +103,11 @@ def _unreached(local: torch.Tensor, *_: torch.Tensor) -> torch.Tensor:
     return local.to(torch.float64).clone()
 
 
+def _the_first(a: torch.Tensor, *_: torch.Tensor) -> torch.Tensor:
+    """``between``'s If when no two directions are opposite: the turns as they are."""
+    return a.clone()
+
+
 def _the_second(_a: torch.Tensor, b: torch.Tensor, _t: torch.Tensor) -> torch.Tensor:
     """The easing's If when every weight is 1: the solved rotations as they are."""
     return b.clone()
@@ -135,6 +144,9 @@ class ReachGraph(nn.Module):
         for k, v in mats.items():
             self.register_buffer(k, _f64(v))
         self.register_buffer("hamilton_v", _f64(mats["hamilton"][:, 1:]))  # the vector part alone
+        # q (0, v)'s products, taken on to the next product's left operand in one constant (a rotation's
+        # first product is never needed itself)
+        self.register_buffer("hamilton_sa", _f64(mats["hamilton"] @ mats["sa"]))
         for k, v in zip(("pair_a", "pair_b", "pair_c"), _pair_matrices()):
             self.register_buffer(k, _f64(v))
         self.register_buffer("cross_x", _f64(_cross_with(np.array([1.0, 0.0, 0.0]))))
@@ -150,8 +162,11 @@ class ReachGraph(nn.Module):
         self.spine = list(SPINE)
         spine_rows = [*SPINE, HEAD_JOINT]
         self.register_buffer("spine_rows", _long(spine_rows))
-        self.register_buffer("tri4", _f64(np.tril(np.ones((4, 4)))))
-        self.register_buffer("tri3", _f64(np.tril(np.ones((3, 3)))))
+        self.register_buffer("spine_only", _long(SPINE))
+        # per pass, from the three bones B (Spine->Chest, Chest->Neck, Neck->Head): the head less each pivot
+        # (head_of @ B) and each pivot less the Spine joint (pivot_of @ B)
+        self.register_buffer("head_of", _f64(np.triu(np.ones((3, 3)))))
+        self.register_buffer("pivot_of", _f64(np.tril(np.ones((3, 3)), -1)))
         self.register_buffer("spine_share", _f64(np.reshape(np.asarray(spine_share, dtype=float), (len(SPINE), 1))))
         # limbs, arms first, each as its chain from the hips (a leg's padded in front with identity
         # joints without offsets); the spine's joints read from the eased spine (rows J+1..)
@@ -221,8 +236,8 @@ class ReachGraph(nn.Module):
 
     def rotate(self, q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """q (0, v) q* for unit q: (n or 1, 4), (n, 3) -> (n, 3)."""
-        m = self.mul(q, v, sb="sb_pure")
-        return torch.matmul(torch.matmul(m, self.sa) * torch.matmul(q, self.sb_conj), self.hamilton_v)
+        m_sa = torch.matmul(torch.matmul(q, self.sa) * torch.matmul(v, self.sb_pure), self.hamilton_sa)
+        return torch.matmul(m_sa * torch.matmul(q, self.sb_conj), self.hamilton_v)
 
     @staticmethod
     def normalize(q: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
@@ -236,20 +251,27 @@ class ReachGraph(nn.Module):
         """``quat.between`` (n, 3), (n, 3) -> (n, 4), opposite directions included."""
         g = self.pair(torch.cat([u, v], dim=-1))
         dot, c, lengths = torch.split(g, [1, 3, 2], dim=-1)  # (one node; slices are one each)
-        uu = lengths[:, 0:1]
         nn_ = torch.sqrt(torch.prod(lengths, dim=-1, keepdim=True))  # |u| |v|
         q = torch.cat([nn_ + dot, c], dim=-1)
-        # opposite: half a turn about an axis orthogonal to u (u x X, else u x Y)
+        # (an If: directions exactly opposite are rare, and their guard is half the nodes; the test as a
+        # float min, one node, where torch.any is three)
+        gap = dot - (-1.0 + 1e-9) * nn_
+        q = torch.cond(torch.amin(gap, dim=(0, 1)) < 0.0, self._half_turns, _the_first, (q, u, lengths, gap))
+        return self.normalize(q)
+
+    def _half_turns(self, q, u, lengths, gap) -> torch.Tensor:
+        """``between`` where u and v are opposite: half a turn about an axis orthogonal to u (u x X, else u x Y)."""
+        uu = lengths[:, 0:1]
         ox = torch.matmul(u, self.cross_x)
         small = torch.sum(ox * ox, dim=-1, keepdim=True) < 1e-12 * uu
         ortho = torch.where(small, torch.matmul(u, self.cross_y), ox)
-        q = torch.where(dot < (-1.0 + 1e-9) * nn_, torch.cat([torch.zeros_like(dot), ortho], dim=-1), q)
-        return self.normalize(q)
+        return torch.where(gap < 0.0, torch.cat([torch.zeros_like(uu), ortho], dim=-1), q)
 
     def aim(self, f: torch.Tensor, share: torch.Tensor) -> torch.Tensor:
         """``slerp(identity, between(a, b), share)`` for rows f = (a, b) (n, 6), share (n, 1); identity where a or b is
-        shorter than a micrometre (the numpy step skips the turn); a turn from exactly opposite
-        directions is left undone (numpy picks any axis; no spine and headset meet that)."""
+        shorter than a micrometre (the numpy step skips the turn: a headset's joint on a spine joint, to
+        rounding, would aim it anywhere); a turn from exactly opposite directions is left undone (numpy picks
+        any axis; no spine and headset meet that)."""
         g = self.pair(f)
         dot, c, lengths = torch.split(g, [1, 3, 2], dim=-1)
         x = torch.sqrt(torch.prod(lengths, dim=-1, keepdim=True)) + dot  # |a||b| + a.b
@@ -263,7 +285,7 @@ class ReachGraph(nn.Module):
         """``quat.slerp`` (n, 4), (n, 4), t (n, 1); b itself where t >= 1 (the numpy step does not
         slerp then), in an ONNX If that every tick with its devices settled (t all 1) skips."""
         b = b.clone()  # (torch.cond's operands may not alias: b is often a view)
-        return torch.cond(torch.all(t >= 1.0), _the_second, self._slerp, (a, b, t))
+        return torch.cond(torch.amin(t, dim=(0, 1)) >= 1.0, _the_second, self._slerp, (a, b, t))
 
     def _slerp(self, a: torch.Tensor, b: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         bb = torch.where(torch.sum(a * b, dim=-1, keepdim=True) < 0, -b, b)
@@ -291,50 +313,52 @@ class ReachGraph(nn.Module):
         w = torch.cat([weight.to(torch.float64) * self.serve, torch.ones(1, dtype=torch.float64)]).reshape(-1, 1)
         root = target_pos[0:1]
         spine = self._head(net, root, target_pos[HEAD : HEAD + 1], target_rot[HEAD : HEAD + 1], o)
-        spine = self.slerp(net[self.spine_rows], spine, w[HEAD : HEAD + 1])
+        spine = self.slerp(torch.index_select(net, 0, self.spine_rows), spine, w[HEAD : HEAD + 1])
         solved = self._limbs(raw, net, spine, root, target_pos, target_rot, o)
-        solved = self.slerp(net[self.limb_rows], solved, w[self.row_weight])
+        solved = self.slerp(torch.index_select(net, 0, self.limb_rows), solved, torch.index_select(w, 0, self.row_weight))
         out = torch.index_select(torch.cat([raw, spine, solved], dim=0), 0, self.pick)
         # every joint of a sensor at weight 0: the network's rotation as it came, bit for bit
-        return torch.where(w[self.joint_weight] <= 0.0, raw, out)
+        return torch.where(torch.index_select(w, 0, self.joint_weight) <= 0.0, raw, out)
 
     def _head(self, net, root, tp, tq, o) -> torch.Tensor:
         """Spine, Chest, Neck, Head local rotations (4, 4) aiming the head at ``tp`` (1, 3)."""
         r0 = net[0:1]
-        rot = [self.mul(r0, net[self.spine[0] : self.spine[0] + 1])]
-        for j in self.spine[1:]:
-            rot.append(self.mul(rot[-1], net[j : j + 1]))
-        R = torch.cat(rot, dim=0)  # world S, C, N
+        own = torch.split(torch.matmul(torch.index_select(net, 0, self.spine_only), self.sb), 1, dim=0)  # (each product's right operand)
+        rot = [r0]
+        for right in own:
+            rot.append(torch.matmul(torch.matmul(rot[-1], self.sa) * right, self.hamilton))
+        R = torch.cat(rot[1:], dim=0)  # world S, C, N
         # each joint's offset turned by its parent's world rotation, summed up the chain
-        steps = self.rotate(torch.cat([r0, R], dim=0), o[self.spine_rows])
-        P = root + torch.matmul(self.tri4, steps)  # (4, 3): S, C, N, H
+        first, B = torch.split(self.rotate(torch.cat([r0, R], dim=0), torch.index_select(o, 0, self.spine_rows)), [1, 3], dim=0)
+        to_target = tp - (root + first)  # from the Spine joint, which the passes do not move
         for _ in range(self.head_passes):  # Jacobi: the three aims from one pose (reach.ReachStep._head)
-            P, R = self._head_pass(P, R, tp)
+            B, R = self._head_pass(B, R, to_target)
         parents = torch.cat([r0, R], dim=0)  # Hips, S, C, N
         children = torch.cat([R, tq], dim=0)  # S, C, N, the headset's joint
-        return self.normalize(self.mul(parents, children, sa="sa_conj"))
+        return self.mul(parents, children, sa="sa_conj")  # (products of unit quaternions: unit to 1e-16)
 
-    def _head_pass(self, P, R, tp) -> tuple[torch.Tensor, torch.Tensor]:
-        """One pass: the spine's joint positions P (4, 3) and world rotations R (3, 4) turned by their
-        shares of their aims at ``tp``."""
-        pivots = P[0:3]
-        turn = self.aim(torch.cat([P[3:4] - pivots, tp - pivots], dim=-1), self.spine_share)  # (3, 4)
-        t01 = self.mul(turn[0:1], turn[1:2])
-        below = torch.cat([turn[0:1], t01, self.mul(t01, turn[2:3])], dim=0)  # each bone's turns below it
-        P = torch.cat([P[0:1], P[0:1] + torch.matmul(self.tri3, self.rotate(below, P[1:4] - pivots))], dim=0)
-        return P, self.mul(below, R)
+    def _head_pass(self, B, R, to_target) -> tuple[torch.Tensor, torch.Tensor]:
+        """One pass: the spine's bones B (3, 3) and world rotations R (3, 4) turned by their shares of their
+        aims at the headset's joint (``to_target`` (1, 3) from the Spine joint)."""
+        aims = torch.cat([torch.matmul(self.head_of, B), to_target - torch.matmul(self.pivot_of, B)], dim=-1)
+        t0, t1, t2 = torch.split(self.aim(aims, self.spine_share), 1, dim=0)  # (3, 4) the three turns
+        t01 = self.mul(t0, t1)
+        below = torch.cat([t0, t01, self.mul(t01, t2)], dim=0)  # each bone's turns below it
+        return self.rotate(below, B), self.mul(below, R)
 
     def _limbs(self, raw, net, spine, root, tp, tq, o) -> torch.Tensor:
         """The limbs' solved rotations: uppers (4), lowers (4), ends (4), the legs' toes (2), the arms'
         shoulders (2)."""
         r0 = net[0:1]
         n = len(self.limb_sensor)
-        L = torch.index_select(torch.cat([net, self.identity, spine], dim=0), 0, self.path_rot).reshape(self.depth, n, 4)
+        L = torch.index_select(torch.cat([net, self.identity, spine], dim=0), 0, self.path_rot)
+        L = torch.split(torch.matmul(L, self.sb), n, dim=0)
         ext_o = torch.cat([o, self.extra_off], dim=0)
         O = torch.index_select(ext_o, 0, self.path_off)
-        G = [self.mul(r0, L[0])]
-        for k in range(1, self.depth):
-            G.append(self.mul(G[-1], L[k]))
+        G = [r0]
+        for right in L:  # each step's right operands (@ sb), all at once above
+            G.append(torch.matmul(torch.matmul(G[-1], self.sa) * right, self.hamilton))
+        G = G[1:]
         mixing = self.mixing  # one more step: the IK baseline's elbow direction, turned by the chest
         rows = self.depth + mixing
         turns = [r0.expand(n, 4), *G[:-1]] + ([G[-5]] if mixing else [])
@@ -343,14 +367,13 @@ class ReachGraph(nn.Module):
         P = root.reshape(1, 3) + Q
         g0, g1, g2, g3 = G[-4:]  # the upper's parent, upper, lower, end
         a, p_lower, p_end = P[self.depth - 3], P[self.depth - 2], P[self.depth - 1]
-        t_pos, t_rot = tp[self.limb_sensor], tq[self.limb_sensor]
+        t_pos, t_rot = torch.index_select(tp, 0, self.limb_sensor), torch.index_select(tq, 0, self.limb_sensor)
         # the hand takes the controller's rotation; the foot the foot tracker's, less the network's bend of the toes
         toes_net = torch.index_select(torch.cat([net, self.identity], dim=0), 0, self.toes_idx)
-        end_rot = torch.where(self.is_leg, self.normalize(self.mul(t_rot, toes_net, sb="sb_conj")), t_rot)
+        end_rot = self.mul(t_rot, toes_net, sb="sb_conj")  # (the arms' "toes" are the identity: exactly t_rot)
         target = t_pos - self.rotate(end_rot, torch.index_select(ext_o, 0, self.toes_idx))  # (arms: no offset)
         bones = O[(self.depth - 2) * n : self.depth * n]  # the lower and end joints' offsets
-        l1 = torch.linalg.vector_norm(bones[:n], dim=-1, keepdim=True)
-        l2 = torch.linalg.vector_norm(bones[n:], dim=-1, keepdim=True)
+        l1, l2 = torch.split(torch.linalg.vector_norm(bones, dim=-1, keepdim=True), n, dim=0)
         na = self.n_arms
         shoulder = torch.index_select(raw, 0, self.shoulder_idx)  # (no turn: as the network gave it)
         pole = p_lower - a
@@ -361,9 +384,9 @@ class ReachGraph(nn.Module):
             # from swing1 * turn. Only a controller beyond its arm's reach turns a clavicle (the numpy step's
             # phi > psi is overshoot > 0), so the turn's nodes sit in an ONNX If that most ticks skip.
             reach = (l1 + l2) * SHOULDER_REACH
-            beyond = (torch.linalg.vector_norm(target - a, dim=-1, keepdim=True) - reach > self.reach_slack) & self.is_arm
+            beyond = torch.amax((torch.linalg.vector_norm(target - a, dim=-1, keepdim=True) - reach)[:na], dim=(0, 1))
             a, pole, bend, g0, shoulder, turn = torch.cond(
-                torch.any(beyond), self._turn_shoulders, self._keep_shoulders,
+                beyond > self.reach_slack, self._turn_shoulders, self._keep_shoulders,
                 (P, target, reach, pole, bend, g0, shoulder, G[-5]))  # (operands may not alias: P, not its rows)
         u1, u2 = self._two_bone(a, target, l1, l2, bend)
         swing1 = self.between(pole, u1)
@@ -372,16 +395,16 @@ class ReachGraph(nn.Module):
         g_upper = self.mul(swing1, g1)
         swing2 = self.between(self.rotate(swing1, p_end - p_lower), u2)
         g_lower = self.mul(swing2, self.mul(swing1, g2))
-        upper = self.mul(g0, g_upper, sa="sa_conj")
-        lower = self.mul(g_upper, g_lower, sa="sa_conj")
-        end = self.mul(g_lower, end_rot, sa="sa_conj")
-        toes = self.mul(end_rot[na:], t_rot[na:], sa="sa_conj")
+        # upper, lower, end and the legs' toes, each from its parent's world rotation, in one product (numpy
+        # normalises each product on the way; products of unit quaternions stay unit to 1e-16)
+        local = self.mul(torch.cat([g0, g_upper, g_lower, end_rot[na:]], dim=0),
+                         torch.cat([g_upper, g_lower, end_rot, t_rot[na:]], dim=0), sa="sa_conj")
         if self.twist_share > 0:
-            arm_lower, arm_end = self._share_twist(lower[:na], self.normalize(end[:na]), bones[n : n + na])
-            lower = torch.cat([arm_lower, lower[na:]], dim=0)
-            end = torch.cat([arm_end, end[na:]], dim=0)
-        # (numpy normalises each product on the way; products of unit quaternions stay unit to 1e-16)
-        return torch.cat([self.normalize(torch.cat([upper, lower, end, toes], dim=0)), shoulder], dim=0)
+            upper, arm_lower, leg_lower, arm_end, rest = torch.split(
+                local, [n, na, n - na, na, local.shape[0] - 2 * n - na], dim=0)
+            arm_lower, arm_end = self._share_twist(arm_lower, arm_end, bones[n : n + na])
+            return torch.cat([upper, arm_lower, leg_lower, arm_end, rest, shoulder], dim=0)
+        return torch.cat([local, shoulder], dim=0)
 
     def _turn_shoulders(self, P, target, reach, pole, bend, g0, shoulder, g_chest):
         """The clavicles' turns applied: the limbs' chains' joint positions P (depth, n, 3), wrist targets,
@@ -442,9 +465,8 @@ class ReachGraph(nn.Module):
         f = self.fallback_pole - torch.sum(self.fallback_pole * u, dim=-1, keepdim=True) * u
         f = f / torch.clamp_min(torch.linalg.vector_norm(f, dim=-1, keepdim=True), 1e-9)
         n = torch.where(pn < 1e-4, f, p / torch.clamp_min(pn, 1e-9))
-        mid = a + l1 * (cos_a * u + sin_a * n)
-        u1 = (mid - a) / l1
-        w2 = a + d * u - mid
+        u1 = cos_a * u + sin_a * n  # (the elbow at a + l1 u1; numpy: (mid - a) / l1, the same to rounding)
+        w2 = d * u - l1 * u1  # the wrist target less the elbow
         u2 = w2 / torch.clamp_min(torch.linalg.vector_norm(w2, dim=-1, keepdim=True), 1e-9)
         return u1, u2
 

@@ -290,16 +290,17 @@ def test_files_pass_the_checker_and_are_self_contained(onnx_model, loaded, tmp_p
     reach = bool(read_metadata(d / mm.REALTIME_FILE).reach)
     assert len(net.graph.node) < 250  # a compact network: the IK is vectorised, not unrolled per joint
     # the tick's math around it: few nodes; the reach step (an If: the head's 3 Jacobi passes unrolled, 3 joints
-    # a pass in one step; 850 with the cyclic solve's 3 x 3 steps): < 680, every branch counted, the nodes a
-    # usual tick skips in the reach's own Ifs (the shoulder turn, the easing slerps) too (754 nodes of math around
-    # the network at one phase, 22 Dec 2026). Counted against the network in the tick graph's own form (one group
+    # a pass in one step, 48 nodes a pass; 850 with the cyclic solve's 3 x 3 steps): < 600, every branch counted,
+    # the nodes a usual tick skips in the reach's own Ifs (the shoulder turn, the easing slerps, the swings'
+    # opposite directions) too (673 nodes of math around the network at one phase, 22 Dec 2026; 754 before the
+    # reach's nodes were trimmed). Counted against the network in the tick graph's own form (one group
     # of K windows): the dynamic-batch file's shape ops differ from it with the network's layout (the head IK: 4
     # Reshapes more).
     K = read_metadata(d / mm.REALTIME_FILE).phases
     fixed = onnx.load(str(export_network(loaded, tmp_path / "network.onnx", phases=K, dynamic_batch=False)))
-    assert _count_nodes(rt.graph) - len(fixed.graph.node) < 120 + (680 if reach else 0)
-    if reach:  # the solve's If (every weight 0), and inside it the shoulder turn's and the two easings'
-        assert _count_ops(rt.graph, "If") == 4
+    assert _count_nodes(rt.graph) - len(fixed.graph.node) < 120 + (600 if reach else 0)
+    if reach:  # the solve's If (every weight 0), and inside it the shoulder turn's, the two easings' and the two
+        assert _count_ops(rt.graph, "If") == 6  # swings' (directions exactly opposite)
     assert reach == any(n.op_type == "If" for n in rt.graph.node)  # every weight 0: the solve skipped
     assert [i.name for i in rt.graph.input][:3] == [mm.IN_WINDOW_POS, mm.IN_WINDOW_ROT, mm.IN_OFFSETS]
     assert [o.name for o in rt.graph.output] == [*(mm.REACH_TICK_OUTPUTS if reach else mm.TICK_OUTPUTS), mm.OUT_SIGN_ANCHOR]

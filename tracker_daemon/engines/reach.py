@@ -60,7 +60,7 @@ SPINE = (J["Spine"], J["Chest"], J["Neck"])
 # on the lower spine: chosen on tuning logs of training styles (benchmarks/e2e.md, 21 Dec, fifth session)
 SPINE_SHARE = (0.4, 0.3, 0.2)
 # three passes: one lands the head 0.3 mm further on the tuning logs of training styles, but 6.0 mm against
-# 2.4 (mean of 30 random bent poses) where the spine is far off; each pass is ~60 graph nodes (benchmarks/e2e.md)
+# 2.4 (mean of 30 random bent poses) where the spine is far off; each pass is 48 graph nodes (benchmarks/e2e.md)
 HEAD_PASSES = 3
 HEAD_SOLVE = "jacobi"  # in the settings: a graph exported with the cyclic solve (before 21 Dec) has none
 # the shoulder turns until the arm reaches at this much of its length: a straight arm has no elbow to keep
