@@ -20,7 +20,7 @@ The same arithmetic as the numpy step, in float64, with its branches as selectio
 Quaternion products are the MatMul forms of ``export/tick_graph.py`` (same-shape operands, or a
 single row against a few). What it costs is onnxruntime's per-node overhead on its tiny nodes
 (0.4-0.8 us each; a batched 3 x 3 MatMul is 1.6 us, so rotation matrices do not pay: tried 22 Dec 2026):
-about 410 on a usual tick, of ~580 in all, since the clavicle turn (a controller beyond its arm's
+about 420 on a usual tick, of ~590 in all, since the clavicle turn (a controller beyond its arm's
 reach), the easing slerps (a device easing in or out) and the swings' guard for opposite directions
 sit in ONNX Ifs; the head's Jacobi passes are 48 nodes each (the bones and the target seen from the
 Spine joint, which they never move; the cyclic solve before them was 128 a pass). Where a product's
@@ -312,9 +312,12 @@ class ReachGraph(nn.Module):
         o = offsets.to(torch.float64)
         w = torch.cat([weight.to(torch.float64) * self.serve, torch.ones(1, dtype=torch.float64)]).reshape(-1, 1)
         root = target_pos[0:1]
-        spine = self._head(net, root, target_pos[HEAD : HEAD + 1], target_rot[HEAD : HEAD + 1], o)
+        # the devices' rotations unit once here, so that no product after needs normalising (numpy normalises
+        # each: the same rotations to rounding)
+        tq = self.normalize(target_rot.to(torch.float64))
+        spine = self._head(net, root, target_pos[HEAD : HEAD + 1], tq[HEAD : HEAD + 1], o)
         spine = self.slerp(torch.index_select(net, 0, self.spine_rows), spine, w[HEAD : HEAD + 1])
-        solved = self._limbs(raw, net, spine, root, target_pos, target_rot, o)
+        solved = self._limbs(raw, net, spine, root, target_pos, tq, o)
         solved = self.slerp(torch.index_select(net, 0, self.limb_rows), solved, torch.index_select(w, 0, self.row_weight))
         out = torch.index_select(torch.cat([raw, spine, solved], dim=0), 0, self.pick)
         # every joint of a sensor at weight 0: the network's rotation as it came, bit for bit

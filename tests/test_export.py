@@ -292,7 +292,7 @@ def test_files_pass_the_checker_and_are_self_contained(onnx_model, loaded, tmp_p
     # the tick's math around it: few nodes; the reach step (an If: the head's 3 Jacobi passes unrolled, 3 joints
     # a pass in one step, 48 nodes a pass; 850 with the cyclic solve's 3 x 3 steps): < 600, every branch counted,
     # the nodes a usual tick skips in the reach's own Ifs (the shoulder turn, the easing slerps, the swings'
-    # opposite directions) too (673 nodes of math around the network at one phase, 22 Dec 2026; 754 before the
+    # opposite directions) too (687 nodes of math around the network at one phase, 22 Dec 2026; 754 before the
     # reach's nodes were trimmed). Counted against the network in the tick graph's own form (one group
     # of K windows): the dynamic-batch file's shape ops differ from it with the network's layout (the head IK: 4
     # Reshapes more).
