@@ -1,0 +1,68 @@
+"""What a gap between calls does to the tick graph's cost: one ``session.run`` every 1/60 s after a sleep,
+every 1/60 s after a busy wait, and back to back, interleaved in rounds (the bench windows, every reach
+weight 1). If the busy wait is as slow as the sleep, the thread's own sleeping is not the cause: the caches
+go cold in the gap (other processes, or on a VM other guests), and no wait strategy in the pacer can help.
+
+    python benchmarks/paced_graph.py [--graph model/default/sparseposer.onnx] [--rounds 6] [--calls 300]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from export.bench import bench_windows
+from tracker_daemon.engines import metadata as mm
+from tracker_daemon.engines.onnx_engine import OnnxPoseEngine
+from tracker_daemon.paths import DEFAULT_MODEL_DIR
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--graph", default=str(DEFAULT_MODEL_DIR / mm.REALTIME_FILE))
+    ap.add_argument("--static", default=str(DEFAULT_MODEL_DIR / mm.STATIC_FILE))
+    ap.add_argument("--rounds", type=int, default=6)
+    ap.add_argument("--calls", type=int, default=300, help="calls per mode in each round")
+    ap.add_argument("--rate", type=float, default=60.0)
+    args = ap.parse_args(argv)
+
+    engine = OnnxPoseEngine(args.graph, threads=1, window=64, static_model=args.static)
+    sp, sr, offsets, _ = bench_windows(engine.window)
+    engine.set_skeleton(offsets)
+    sp = [np.ascontiguousarray(x) for x in sp]
+    sr = [np.ascontiguousarray(x) for x in sr]
+    weight = np.ones(len(sp[0][0]))
+    period = 1.0 / args.rate
+
+    def call(i: int) -> float:
+        t0 = time.perf_counter()
+        engine.infer_reach(sp[i % len(sp)], sr[i % len(sp)], weight)
+        return time.perf_counter() - t0
+
+    def spin(seconds: float) -> None:
+        end = time.perf_counter() + seconds
+        while time.perf_counter() < end:
+            pass
+
+    waits = {"after a sleep": lambda: time.sleep(period), "after a busy wait": lambda: spin(period),
+             "back to back": lambda: None}
+    for i in range(100):
+        call(i)
+    times: dict[str, list[float]] = {k: [] for k in waits}
+    for _ in range(args.rounds):
+        for mode, wait in waits.items():
+            for i in range(args.calls):
+                wait()
+                times[mode].append(call(i))
+    base = float(np.median(times["back to back"]))
+    print(f"{args.graph}, OnnxPoseEngine.infer_reach, {args.rounds} rounds of {args.calls} calls a mode:")
+    for mode, t in times.items():
+        x = np.array(t) * 1e3
+        print(f"  {mode:18s} p50 {np.percentile(x, 50):6.3f}  p90 {np.percentile(x, 90):6.3f}  "
+              f"p99 {np.percentile(x, 99):6.3f} ms  ({np.median(t) / base:.2f}x back to back at p50)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
