@@ -157,9 +157,8 @@ class ReachGraph(nn.Module):
         self.register_buffer("straight_slack", _f64([[1e-9]]))
         # a nanometre inside the reach still runs the clavicles' turn (the numpy step's own test is phi > psi)
         self.register_buffer("reach_slack", _f64([[-1e-9]]))
-        # head: the spine chain's FK (offsets of Spine, Chest, Neck, Head; positions as a running sum),
-        # then per pass the three joints' shares of their aims and the bones' running sum
-        self.spine = list(SPINE)
+        # head: the spine chain's FK (offsets of Spine, Chest, Neck, Head), then per pass the three joints'
+        # shares of their aims, from the bones and the target seen from the Spine joint
         spine_rows = [*SPINE, HEAD_JOINT]
         self.register_buffer("spine_rows", _long(spine_rows))
         self.register_buffer("spine_only", _long(SPINE))
@@ -197,7 +196,6 @@ class ReachGraph(nn.Module):
             raise ValueError("reach graph: an arm's upper joint is not on its shoulder")
         self.register_buffer("shoulder_idx", _long(shoulders))
         self.register_buffer("fallback_pole", _f64([limb.fallback_pole for limb in order]))
-        self.register_buffer("is_leg", torch.tensor([[limb.toes is not None] for limb in order]))
         self.register_buffer("is_arm", torch.tensor([[limb.toes is None] for limb in order]))
         sensors = [limb.sensor for limb in order]
         self.register_buffer("limb_sensor", _long(sensors))
@@ -232,7 +230,11 @@ class ReachGraph(nn.Module):
     # ------------------------------------------------------------------ quaternion algebra
 
     def mul(self, a: torch.Tensor, b: torch.Tensor, sa: str = "sa", sb: str = "sb") -> torch.Tensor:
-        return torch.matmul(torch.matmul(a, getattr(self, sa)) * torch.matmul(b, getattr(self, sb)), self.hamilton)
+        return self.mul_taken(a, torch.matmul(b, getattr(self, sb)), sa)
+
+    def mul_taken(self, a: torch.Tensor, b_sb: torch.Tensor, sa: str = "sa") -> torch.Tensor:
+        """``mul`` with the right operand already taken through ``sb`` (a chain's, all at once)."""
+        return torch.matmul(torch.matmul(a, getattr(self, sa)) * b_sb, self.hamilton)
 
     def rotate(self, q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """q (0, v) q* for unit q: (n or 1, 4), (n, 3) -> (n, 3)."""
@@ -329,7 +331,7 @@ class ReachGraph(nn.Module):
         own = torch.split(torch.matmul(torch.index_select(net, 0, self.spine_only), self.sb), 1, dim=0)  # (each product's right operand)
         rot = [r0]
         for right in own:
-            rot.append(torch.matmul(torch.matmul(rot[-1], self.sa) * right, self.hamilton))
+            rot.append(self.mul_taken(rot[-1], right))
         R = torch.cat(rot[1:], dim=0)  # world S, C, N
         # each joint's offset turned by its parent's world rotation, summed up the chain
         first, B = torch.split(self.rotate(torch.cat([r0, R], dim=0), torch.index_select(o, 0, self.spine_rows)), [1, 3], dim=0)
@@ -360,7 +362,7 @@ class ReachGraph(nn.Module):
         O = torch.index_select(ext_o, 0, self.path_off)
         G = [r0]
         for right in L:  # each step's right operands (@ sb), all at once above
-            G.append(torch.matmul(torch.matmul(G[-1], self.sa) * right, self.hamilton))
+            G.append(self.mul_taken(G[-1], right))
         G = G[1:]
         mixing = self.mixing  # one more step: the IK baseline's elbow direction, turned by the chest
         rows = self.depth + mixing
@@ -368,7 +370,7 @@ class ReachGraph(nn.Module):
         steps = self.rotate(torch.cat(turns, dim=0), O).reshape(rows, n * 3)
         Q = torch.matmul(self.tri, steps).reshape(rows, n, 3)  # from the root
         P = root.reshape(1, 3) + Q
-        g0, g1, g2, g3 = G[-4:]  # the upper's parent, upper, lower, end
+        g0, g1, g2, _ = G[-4:]  # the upper's parent, upper, lower (the end's is solved anew)
         a, p_lower, p_end = P[self.depth - 3], P[self.depth - 2], P[self.depth - 1]
         t_pos, t_rot = torch.index_select(tp, 0, self.limb_sensor), torch.index_select(tq, 0, self.limb_sensor)
         # the hand takes the controller's rotation; the foot the foot tracker's, less the network's bend of the toes
