@@ -2,6 +2,8 @@
 every 1/60 s after a busy wait, and back to back, interleaved in rounds (the bench windows, every reach
 weight 1). If the busy wait is as slow as the sleep, the thread's own sleeping is not the cause: the caches
 go cold in the gap (other processes, or on a VM other guests), and no wait strategy in the pacer can help.
+A control that is not onnxruntime at all (numpy products of 32x32 matrices, in the L1 cache) is timed the
+same way: if it slows as much, the machine is slow after a gap, whatever the work.
 
     python benchmarks/paced_graph.py [--graph model/default/sparseposer.onnx] [--rounds 6] [--calls 300]
 """
@@ -40,6 +42,15 @@ def main(argv: list[str] | None = None) -> int:
         engine.infer_reach(sp[i % len(sp)], sr[i % len(sp)], weight)
         return time.perf_counter() - t0
 
+    m = np.random.default_rng(0).random((32, 32)) * 0.03
+
+    def control(i: int) -> float:  # ~0.5 ms of arithmetic on 8 KB: nothing for a cache to lose
+        t0 = time.perf_counter()
+        x = m
+        for _ in range(100):
+            x = m @ x
+        return time.perf_counter() - t0
+
     def spin(seconds: float) -> None:
         end = time.perf_counter() + seconds
         while time.perf_counter() < end:
@@ -49,18 +60,24 @@ def main(argv: list[str] | None = None) -> int:
              "back to back": lambda: None}
     for i in range(100):
         call(i)
-    times: dict[str, list[float]] = {k: [] for k in waits}
+        control(i)
+    works = {f"{args.graph}, OnnxPoseEngine.infer_reach": call, "the numpy control (32x32 products)": control}
+    times: dict[tuple[str, str], list[float]] = {(w, k): [] for w in works for k in waits}
     for _ in range(args.rounds):
-        for mode, wait in waits.items():
-            for i in range(args.calls):
-                wait()
-                times[mode].append(call(i))
-    base = float(np.median(times["back to back"]))
-    print(f"{args.graph}, OnnxPoseEngine.infer_reach, {args.rounds} rounds of {args.calls} calls a mode:")
-    for mode, t in times.items():
-        x = np.array(t) * 1e3
-        print(f"  {mode:18s} p50 {np.percentile(x, 50):6.3f}  p90 {np.percentile(x, 90):6.3f}  "
-              f"p99 {np.percentile(x, 99):6.3f} ms  ({np.median(t) / base:.2f}x back to back at p50)")
+        for work, fn in works.items():
+            for mode, wait in waits.items():
+                for i in range(args.calls):
+                    wait()
+                    times[(work, mode)].append(fn(i))
+    print(f"{args.rounds} rounds of {args.calls} calls a mode, interleaved:")
+    for work in works:
+        base = float(np.median(times[(work, "back to back")]))
+        print(f"{work}:")
+        for mode in waits:
+            t = times[(work, mode)]
+            x = np.array(t) * 1e3
+            print(f"  {mode:18s} p50 {np.percentile(x, 50):6.3f}  p90 {np.percentile(x, 90):6.3f}  "
+                  f"p99 {np.percentile(x, 99):6.3f} ms  ({np.median(t) / base:.2f}x back to back at p50)")
     return 0
 
 

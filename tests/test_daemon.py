@@ -64,6 +64,11 @@ def test_status_line_and_summary():
     s = st.summary()
     json.dumps(s)  # JSON-able, no NaN
     assert s["ticks"] == 100 and s["tick_ms"]["p50"] == pytest.approx(1.5, abs=0.02)
+    assert s["wake_late_ms"] == {"p50": None, "p99": None, "max": None, "samples": 0}  # nothing paced
+    for ms in (0.02, 0.03, 0.05, 4.0):
+        st.late.add(ms)
+    late = st.summary()["wake_late_ms"]
+    assert late["samples"] == 4 and late["p50"] == pytest.approx(0.03, abs=0.011) and late["max"] == 4.0
 
 
 def test_rss_is_read_on_linux():

@@ -241,3 +241,27 @@ def test_daemon_bench_reports_the_graph_beside_the_tick(engine, tmp_path):
     assert res["tick_over_graph_p50"] == pytest.approx(t["p50"] / g["p50"], abs=0.01)
     assert res["machine"]["cpu"] and res["rss"]["samples"] == 5
     assert "engine_ms" not in res and "cpu_ms_per_period" not in res
+    assert res["wake_late_ms"] is None and res["windows_5s"] is None  # a fast run has no deadlines
+
+
+def test_realtime_bench_reports_the_wake_ups_and_the_windows_spread(tmp_path):
+    """``bench --realtime``: how late the pacer woke for each deadline, and the run in 5-second windows (the
+    spread of their p50s and p99s, of the tick and of the graph alone), from 11 s of real 60 Hz ticks."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "bench.json"
+    r = subprocess.run([sys.executable, "-m", "tracker_daemon.app.cli", "bench", "--json", str(out), "--quiet",
+                        "--engine", "ik", "--realtime", "--duration", "11", "--warmup", "1"],
+                       cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(out.read_text())
+    assert res["mode"] == "realtime" and 600 <= res["ticks"] <= 662
+    late = res["wake_late_ms"]
+    assert late["samples"] == res["ticks"]  # one per tick, each tick waited for its deadline
+    assert 0 <= late["p50"] <= late["p99"] <= late["max"] and late["p50"] < 1000 / 60
+    w = res["windows_5s"]
+    assert w["windows"] == res["ticks"] // 300 == 2 and w["ticks_each"] == 300
+    for key in ("tick_ms_p50", "tick_ms_p99", "graph_ms_p50", "graph_ms_p99"):
+        assert 0 < w[key]["min"] <= w[key]["median"] <= w[key]["max"], key
+    assert w["tick_ms_p99"]["max"] <= res["tick_ms"]["max"] and w["graph_ms_p50"]["max"] <= w["tick_ms_p50"]["max"]

@@ -357,7 +357,9 @@ class Daemon:
             tick_start = None
             while not self.stop_event.is_set():
                 if self.paced:
-                    tick_start = pacer.deadline() + pacer.wait()  # the time the pacer read as it woke
+                    late = pacer.wait()
+                    tick_start = pacer.deadline() + late  # the time the pacer read as it woke
+                    stats.late.add(late * 1000.0)
                 res = self.step(tick_start)
                 if res is None:
                     log.info("the device source has ended")

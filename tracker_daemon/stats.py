@@ -134,6 +134,7 @@ class TickStats:
         self.tick = LatencyHistogram()
         self.graph = LatencyHistogram()  # the engine's own call (onnx: session.run), as it times it
         self.cpu = LatencyHistogram()  # CPU ms per tick, one value per sample_cpu() (once a second)
+        self.late = LatencyHistogram()  # paced runs: how late the pacer woke for each tick's deadline (ms)
         self._cpu_mark: tuple[float, int] | None = None
         self._recent = np.zeros(self.recent_size)
         self._recent_t = np.zeros(self.recent_size)
@@ -223,12 +224,14 @@ class TickStats:
                                             "p99": round(self.cpu.percentile(99), 3),
                                             "max": round(self.cpu.max, 3), "samples": self.cpu.n},
             "cpu_percent": round(100.0 * cpu / el, 2) if el > 0 else None,
+            "wake_late_ms": {"p50": round(self.late.percentile(50), 3), "p99": round(self.late.percentile(99), 3),
+                             "max": round(self.late.max, 3) if self.late.n else None, "samples": self.late.n},
             "rss_mb": {"start": mb(self.rss_start), "end": mb(self.rss_last), "peak": mb(self.rss_peak)},
         }
         for k, v in out["tick_ms"].items():
             if v != v:  # NaN (no ticks): JSON has no NaN
                 out["tick_ms"][k] = None
-        for key in ("graph_ms", "cpu_ms_per_tick_each_second"):
+        for key in ("graph_ms", "cpu_ms_per_tick_each_second", "wake_late_ms"):
             for k, v in out[key].items():
                 if v != v:
                     out[key][k] = None
