@@ -3,9 +3,11 @@ every 1/60 s after a busy wait, and back to back, interleaved in rounds (the ben
 weight 1). If the busy wait is as slow as the sleep, the thread's own sleeping is not the cause: the caches
 go cold in the gap (other processes, or on a VM other guests), and no wait strategy in the pacer can help.
 A control that is not onnxruntime at all (numpy products of 32x32 matrices, in the L1 cache) is timed the
-same way: if it slows as much, the machine is slow after a gap, whatever the work.
+same way: if it slows as much, the machine is slow after a gap, whatever the work. ``--tails`` adds waits that
+sleep, then spin the last few ms before the call (what a pacer could buy with CPU), with their CPU per period.
 
     python benchmarks/paced_graph.py [--graph model/default/sparseposer.onnx] [--rounds 6] [--calls 300]
+                                     [--tails 2,4]
 """
 from __future__ import annotations
 
@@ -27,7 +29,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=6)
     ap.add_argument("--calls", type=int, default=300, help="calls per mode in each round")
     ap.add_argument("--rate", type=float, default=60.0)
+    ap.add_argument("--tails", default="", metavar="MS,MS",
+                    help="also: sleep, then spin the last MS ms before each call (the graph only)")
     args = ap.parse_args(argv)
+    tails = [float(x) / 1000.0 for x in args.tails.split(",") if x.strip()]
 
     engine = OnnxPoseEngine(args.graph, threads=1, window=64, static_model=args.static)
     sp, sr, offsets, _ = bench_windows(engine.window)
@@ -58,26 +63,36 @@ def main(argv: list[str] | None = None) -> int:
 
     waits = {"after a sleep": lambda: time.sleep(period), "after a busy wait": lambda: spin(period),
              "back to back": lambda: None}
+    for tail in tails:
+        waits[f"sleep, spin {tail * 1e3:g} ms"] = lambda tail=tail: (time.sleep(period - tail), spin(tail))
     for i in range(100):
         call(i)
         control(i)
     works = {f"{args.graph}, OnnxPoseEngine.infer_reach": call, "the numpy control (32x32 products)": control}
     times: dict[tuple[str, str], list[float]] = {(w, k): [] for w in works for k in waits}
+    cpu: dict[tuple[str, str], float] = {(w, k): 0.0 for w in works for k in waits}
     for _ in range(args.rounds):
-        for work, fn in works.items():
+        for w, (work, fn) in enumerate(works.items()):
             for mode, wait in waits.items():
+                if w and mode.startswith("sleep, spin"):
+                    continue  # the spin tails for the graph only
+                c0 = time.process_time()
                 for i in range(args.calls):
                     wait()
                     times[(work, mode)].append(fn(i))
+                cpu[(work, mode)] += time.process_time() - c0
     print(f"{args.rounds} rounds of {args.calls} calls a mode, interleaved:")
     for work in works:
         base = float(np.median(times[(work, "back to back")]))
         print(f"{work}:")
         for mode in waits:
             t = times[(work, mode)]
+            if not t:
+                continue
             x = np.array(t) * 1e3
             print(f"  {mode:18s} p50 {np.percentile(x, 50):6.3f}  p90 {np.percentile(x, 90):6.3f}  "
-                  f"p99 {np.percentile(x, 99):6.3f} ms  ({np.median(t) / base:.2f}x back to back at p50)")
+                  f"p99 {np.percentile(x, 99):6.3f} ms  ({np.median(t) / base:.2f}x back to back at p50; "
+                  f"CPU {cpu[(work, mode)] * 1e3 / len(t):.2f} ms a call, its wait included)")
     return 0
 
 
