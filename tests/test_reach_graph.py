@@ -222,12 +222,12 @@ def test_the_engine_gives_the_network_pose_and_the_reached_one_in_one_run(reach_
         eng.infer_reach(wp, wq, np.ones(5))
 
 
-def _replay(engine, log=EXAMPLES_DIR / "varied.jsonl.gz", reach=True):
+def _replay(engine, log=EXAMPLES_DIR / "varied.jsonl.gz", reach=True, **daemon_options):
     backend = ReplayBackend(log, realtime=False, on_error="skip")
     backend.open()
     calibration, _ = calibrate_from_stream(backend)
     frames = []
-    d = Daemon(backend, calibration, engine, [], paced=False, reach=reach,
+    d = Daemon(backend, calibration, engine, [], paced=False, reach=reach, **daemon_options,
                on_tick=lambda r: frames.append(None if r.frame is None else r.frame.world_positions.copy()))
     d.run()
     d.close()

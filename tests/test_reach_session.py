@@ -11,7 +11,9 @@ import pytest
 from test_reach import _pose
 from test_reach_graph import ROOT, _error, _replay, _targets
 
+import tracker_daemon.daemon as daemon_module
 from tracker_daemon.engines.ik_engine import IKPoseEngine
+from tracker_daemon.engines.onnx_engine import OnnxPoseEngine
 from tracker_daemon.engines.reach import ReachStep
 from tracker_daemon.engines.reach_session import (
     ReachGraphError,
@@ -78,3 +80,36 @@ def test_a_missing_or_foreign_reach_graph_falls_back_to_numpy_with_a_warning(tmp
     with pytest.raises(ReachGraphError, match="metadata field 'format' expected 'sparseposer-reach'"):
         ReachSession(model)
     assert open_reach_session(model) is None and open_reach_session(None) is None
+
+
+def test_the_daemon_reaches_from_a_steadied_pose_through_the_reach_graph(monkeypatch, caplog):
+    """Where the tracking state or the calibration hold changed the engine's pose (the varied log's short
+    losses and its T-pose), the engine graph's reach (from its own pose) does not serve: the daemon reaches
+    from the changed pose through the shipped reach graph, one session.run, not numpy's step. The same
+    frames as numpy's; a graph with other settings, or none, leaves numpy's step."""
+    graph, g_frames = _replay(OnnxPoseEngine())  # the bundled model
+    numpy_, n_frames = _replay(OnnxPoseEngine(), reach_graph=None)
+    n = len(g_frames)
+    assert graph.reach_after is not None and numpy_.reach_after is None and numpy_.reach_after_ticks == 0
+    assert graph.reach_graph_ticks == numpy_.reach_graph_ticks < n
+    assert graph.reach_after_ticks == n - graph.reach_graph_ticks > 50  # every other tick: the reach graph
+    err = max(float(np.abs(a - b).max()) for a, b in zip(g_frames, n_frames) if a is not None)
+    assert err < 1e-6  # metres
+
+    real_open = daemon_module.open_reach_session
+
+    def other_settings(path):
+        s = real_open(path)
+        s.settings = {**s.settings, "head_passes": 2}
+        return s
+
+    monkeypatch.setattr(daemon_module, "open_reach_session", other_settings)
+    d, _ = _replay(OnnxPoseEngine())
+    assert d.reach_after is None and d.reach_after_ticks == 0 and d.reach_graph_ticks == graph.reach_graph_ticks
+    monkeypatch.setattr(daemon_module, "open_reach_session", real_open)
+    with caplog.at_level(logging.WARNING):
+        d, frames = _replay(OnnxPoseEngine(), reach_graph=REACH_GRAPH.with_name("none.onnx"))
+    assert d.reach_after is None and d.reach_after_ticks == 0 and "none.onnx: no reach graph there" in caplog.text
+    assert len(frames) == n
+    off, _ = _replay(OnnxPoseEngine(), reach=False)
+    assert off.reach is None and off.reach_after is None and off._reach_graph is None  # reach off: nothing opened

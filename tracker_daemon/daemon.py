@@ -8,7 +8,9 @@ One tick (:meth:`Daemon.step`):
 4. push them into the 64-frame ring buffer (:mod:`tracker_daemon.tracking.ring_buffer`);
 5. the pose engine: the window -> local rotations of the current frame; while the user still
    stands in the calibration T-pose, that pose (:mod:`tracker_daemon.tracking.calibration_hold`);
-   then the reach step (:mod:`tracker_daemon.engines.reach`), in the engine's graph or in numpy;
+   then the reach step (:mod:`tracker_daemon.engines.reach`), in the engine's graph; where the tracking
+   state or the hold changed the engine's pose, from that pose through the shipped reach graph
+   (:mod:`tracker_daemon.engines.reach_session`), or numpy's step where that graph is not usable;
 6. build the :class:`BodyFrame`: root (Hips) position from the pelvis sensor,
    world transforms by FK with the calibrated offsets, the head from the HMD;
 7. validate it (finite, unit quaternions, sane positions; a bad one is never
@@ -23,6 +25,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Protocol, Sequence
 
 import numpy as np
@@ -31,11 +34,13 @@ from calibration.apply import Calibration
 from tracker_daemon.backends.base import DeviceBackend, FrameSample
 from tracker_daemon.engines.base import PoseEngine
 from tracker_daemon.engines.reach import ReachStep
+from tracker_daemon.engines.reach_session import ReachSession, open_reach_session
 from tracker_daemon.kinematics.fk import forward_kinematics_frame, local_from_global
 from tracker_daemon.kinematics.skeleton import JOINT_NAMES, PARENTS, SPARSE_JOINTS
 from tracker_daemon.outputs.base import BodyFrame, Output, all_finite
 from tracker_daemon.outputs.bvh_recorder import BVHRecorder
 from tracker_daemon.pacer import Pacer, WindowsTimer
+from tracker_daemon.paths import REACH_GRAPH
 from tracker_daemon.stats import TickStats
 from tracker_daemon.tracking import gate
 from tracker_daemon.tracking.calibration_hold import CalibrationHold
@@ -127,6 +132,7 @@ class Daemon:
         gate_limits: GateLimits | None = None,
         reach: bool = True,
         calibration_hold: bool = True,
+        reach_graph: str | Path | None = REACH_GRAPH,
     ) -> None:
         self.backend = backend
         self.engine = engine
@@ -145,6 +151,10 @@ class Daemon:
         # the calibration pose while the user stands in it: part of the product's chain, like the reach
         # (reach off is the paper's chain: the network's pose throughout)
         self.use_calibration_hold = bool(calibration_hold) and self.use_reach
+        # The reach from a pose the tracking state or the hold changed (the engine's graph reached from its
+        # own): one session.run of the shipped reach graph, ~0.4 ms, where numpy's step costs ~2 ms (4 ms
+        # paced); those ticks (a device lost or coming back, the calibration pose) were the slowest.
+        self._reach_graph: ReachSession | None = open_reach_session(reach_graph) if self.use_reach else None
         self.stats = TickStats(rate_hz=self.rate_hz)
         self.tick_end = 0.0  # time.perf_counter() at the end of the last tick
         self.stop_event = threading.Event()
@@ -172,6 +182,14 @@ class Daemon:
         )
         self.role_check = RoleCheck(rate_hz=self.rate_hz)
         self.reach = ReachStep(self.offsets) if self.use_reach else None
+        self.reach_after: ReachSession | None = None  # the reach graph for the steadied poses (None: numpy's)
+        if self.reach is not None and self._reach_graph is not None:
+            if self._reach_graph.settings == self.reach.settings():
+                self.reach_after = self._reach_graph
+                self.reach_after.set_offsets(self.offsets)
+            else:
+                log.debug("%s solves with other settings than this version's reach: numpy's step instead",
+                          self._reach_graph.path)
         self.hold = CalibrationHold(tp[SPARSE_JOINTS], local_from_global(tq, PARENTS)) \
             if self.use_calibration_hold else None
         # An engine whose graph solves the reach with these very settings is handed the weights
@@ -179,7 +197,8 @@ class Daemon:
         self.reach_in_graph = self.reach is not None and getattr(self.engine, "reach_settings", None) == \
             self.reach.settings()
         self._check_reach_graph()
-        self.reach_graph_ticks = 0  # ticks sent with the graph's reach (the others: numpy's, or none)
+        self.reach_graph_ticks = 0  # ticks sent with the engine graph's reach
+        self.reach_after_ticks = 0  # ticks reached from a steadied pose through the reach graph (not numpy)
         self.ring.reset()
         self._last_good = None
         self._last_local = None
@@ -241,7 +260,7 @@ class Daemon:
                     local = reached / np.linalg.norm(reached, axis=-1, keepdims=True)
                     self.reach_graph_ticks += 1
                 else:  # hands, feet and head exactly where their devices are
-                    local = self.reach.solve(steadied, fed_p[0], fed_p, fed_q, weight)
+                    local = self._reach_from(steadied, fed_p, fed_q, weight)
             except Exception as e:  # the body must not stop on a numerical corner case: the last good pose
                 self._report_bad("post", f"the reach step failed ({type(e).__name__}: {e}); holding the last pose")
                 local = None
@@ -278,6 +297,16 @@ class Daemon:
         if self.on_tick is not None:
             self.on_tick(res)
         return res
+
+    def _reach_from(self, local: np.ndarray, fed_p: np.ndarray, fed_q: np.ndarray, weight: np.ndarray) -> np.ndarray:
+        """The reach step from ``local`` (not the engine's own pose): the reach graph where it is usable and
+        answers unit rows, numpy's :class:`ReachStep` otherwise (the same body, to well under a micrometre)."""
+        if self.reach_after is not None:
+            reached = self.reach_after.solve(local, fed_p, fed_q, weight)
+            if _unit_rows(reached):
+                self.reach_after_ticks += 1
+                return reached / np.linalg.norm(reached, axis=-1, keepdims=True)
+        return self.reach.solve(local, fed_p[0], fed_p, fed_q, weight)
 
     def _check_reach_graph(self) -> None:
         """A graph that solves the reach with other settings (exported before the reach step changed) is

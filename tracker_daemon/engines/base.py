@@ -15,7 +15,8 @@ protocol's required part:
   window's last frame (the root at its sensor 0).
 
 The daemon hands the solve over only when ``reach_settings`` equals its own ``ReachStep``'s,
-and still runs the numpy solve on the ticks where the tracking state steadies a limb first.
+and on the ticks where the tracking state steadies a limb first reaches from the steadied pose itself
+(through the shipped reach graph, ``engines/reach_session.py``, or numpy's step where it is not usable).
 """
 from __future__ import annotations
 
