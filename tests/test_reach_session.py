@@ -106,6 +106,24 @@ def test_the_daemon_reaches_from_a_steadied_pose_through_the_reach_graph(monkeyp
     monkeypatch.setattr(daemon_module, "open_reach_session", other_settings)
     d, _ = _replay(OnnxPoseEngine())
     assert d.reach_after is None and d.reach_after_ticks == 0 and d.reach_graph_ticks == graph.reach_graph_ticks
+
+    def failing(path):  # a graph that cannot run: numpy's step, the same frames, said once
+        s = real_open(path)
+
+        def boom(*args):
+            raise RuntimeError("onnxruntime failed\nsecond line")
+
+        s.solve = boom
+        return s
+
+    monkeypatch.setattr(daemon_module, "open_reach_session", failing)
+    with caplog.at_level(logging.WARNING):
+        d, f_frames = _replay(OnnxPoseEngine())
+    assert d.reach_after is not None and d.reach_after_ticks == 0
+    assert max(float(np.abs(a - b).max()) for a, b in zip(f_frames, n_frames) if a is not None) < 1e-9
+    said = [r.getMessage() for r in caplog.records if "the reach graph failed" in r.getMessage()]
+    assert len(said) == 1 and "(RuntimeError: onnxruntime failed); numpy's reach step instead" in said[0]
+    caplog.clear()
     monkeypatch.setattr(daemon_module, "open_reach_session", real_open)
     with caplog.at_level(logging.WARNING):
         d, frames = _replay(OnnxPoseEngine(), reach_graph=REACH_GRAPH.with_name("none.onnx"))

@@ -302,7 +302,13 @@ class Daemon:
         """The reach step from ``local`` (not the engine's own pose): the reach graph where it is usable and
         answers unit rows, numpy's :class:`ReachStep` otherwise (the same body, to well under a micrometre)."""
         if self.reach_after is not None:
-            reached = self.reach_after.solve(local, fed_p, fed_q, weight)
+            try:
+                reached = self.reach_after.solve(local, fed_p, fed_q, weight)
+            except Exception as e:  # onnxruntime's own types: numpy's step then, the same body
+                first = (str(e).splitlines() or [""])[0]
+                self._report_bad("reach_after", f"{self.reach_after.path}: the reach graph failed ({type(e).__name__}: "
+                                 f"{first}); numpy's reach step instead")
+                reached = np.zeros((1, 4))
             if _unit_rows(reached):
                 self.reach_after_ticks += 1
                 return reached / np.linalg.norm(reached, axis=-1, keepdims=True)
