@@ -308,10 +308,10 @@ class Daemon:
                 first = (str(e).splitlines() or [""])[0]
                 self._report_bad("reach_after", f"{self.reach_after.path}: the reach graph failed ({type(e).__name__}: "
                                  f"{first}); numpy's reach step instead")
-                reached = np.zeros((1, 4))
-            if _unit_rows(reached):
-                self.reach_after_ticks += 1
-                return reached / np.linalg.norm(reached, axis=-1, keepdims=True)
+            else:
+                if _unit_rows(reached):
+                    self.reach_after_ticks += 1
+                    return reached / np.linalg.norm(reached, axis=-1, keepdims=True)
         return self.reach.solve(local, fed_p[0], fed_p, fed_q, weight)
 
     def _check_reach_graph(self) -> None:

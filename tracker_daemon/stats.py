@@ -113,6 +113,13 @@ class LatencyHistogram:
     def mean(self) -> float:
         return self.total / self.n if self.n else float("nan")
 
+    def as_dict(self) -> dict[str, Any]:
+        """{p50, p99, max, samples} in ms to 0.001, the values None while it is empty (JSON has no NaN)."""
+        if not self.n:
+            return {"p50": None, "p99": None, "max": None, "samples": 0}
+        return {"p50": round(self.percentile(50), 3), "p99": round(self.percentile(99), 3),
+                "max": round(self.max, 3), "samples": self.n}
+
 
 @dataclass
 class TickStats:
@@ -224,14 +231,13 @@ class TickStats:
                                             "p99": round(self.cpu.percentile(99), 3),
                                             "max": round(self.cpu.max, 3), "samples": self.cpu.n},
             "cpu_percent": round(100.0 * cpu / el, 2) if el > 0 else None,
-            "wake_late_ms": {"p50": round(self.late.percentile(50), 3), "p99": round(self.late.percentile(99), 3),
-                             "max": round(self.late.max, 3) if self.late.n else None, "samples": self.late.n},
+            "wake_late_ms": self.late.as_dict(),
             "rss_mb": {"start": mb(self.rss_start), "end": mb(self.rss_last), "peak": mb(self.rss_peak)},
         }
         for k, v in out["tick_ms"].items():
             if v != v:  # NaN (no ticks): JSON has no NaN
                 out["tick_ms"][k] = None
-        for key in ("graph_ms", "cpu_ms_per_tick_each_second", "wake_late_ms"):
+        for key in ("graph_ms", "cpu_ms_per_tick_each_second"):
             for k, v in out[key].items():
                 if v != v:
                     out[key][k] = None

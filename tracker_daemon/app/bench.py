@@ -62,21 +62,6 @@ def add_bench_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
     return p
 
 
-def _cpu_by_second(stats) -> dict:
-    h = stats.cpu  # the daemon's once-a-second samples (TickStats.sample_cpu)
-    if not h.n:
-        return {"p50": None, "p99": None, "max": None, "samples": 0}
-    return {"p50": round(h.percentile(50), 3), "p99": round(h.percentile(99), 3), "max": round(h.max, 3),
-            "samples": h.n}
-
-
-def _late(stats) -> dict:
-    """How late the pacer woke for the ticks' deadlines (ms): what a sensor sample waits beyond its slot."""
-    h = stats.late
-    return {"p50": round(h.percentile(50), 3), "p99": round(h.percentile(99), 3), "max": round(h.max, 3),
-            "samples": h.n} if h.n else {"p50": None, "p99": None, "max": None, "samples": 0}
-
-
 def _windows(lat: np.ndarray, graph: np.ndarray, size: int) -> dict | None:
     """The run cut into windows of ``size`` ticks (5 s): the spread of their p50s and p99s, of the tick and of
     the graph alone. The graph's work is the same every tick, so where its windows spread the machine moved."""
@@ -203,8 +188,9 @@ def run_bench(args: argparse.Namespace) -> int:
         "overrun_rate": None,
         "missed_deadlines": int(st.missed_deadlines),
         "graph_ms": {"p50": pct(graph_a, 50), "p99": pct(graph_a, 99), "max": round(float(graph_a.max()), 3)},
-        "cpu_ms_per_tick": {"mean": round(cpu_total_ms / len(lat_a), 3), **_cpu_by_second(st)},
-        "wake_late_ms": _late(st) if args.realtime else None,
+        "cpu_ms_per_tick": {"mean": round(cpu_total_ms / len(lat_a), 3), **st.cpu.as_dict()},  # sampled once a second
+        # how late the pacer woke for the deadlines: what a sensor sample waits beyond its slot
+        "wake_late_ms": st.late.as_dict() if args.realtime else None,
         "windows_5s": _windows(lat_a, graph_a, int(round(5 * args.rate))) if args.realtime else None,
         "cpu_percent_of_one_core": round(100.0 * cpu_total_ms / (1000.0 * st.elapsed()), 1)
         if st.elapsed() > 0 else None,
