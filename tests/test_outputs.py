@@ -109,6 +109,29 @@ def test_nonfinite_frame_never_reaches_the_wire(rx, kind, where, caplog):
     assert sum("non-finite" in r.getMessage() for r in caplog.records) == 1  # reported once
 
 
+def test_a_frame_checked_once_is_checked_again_when_a_field_is_set(rx):
+    # The daemon's check and each output share one finiteness answer per frame (BodyFrame.numbers_finite):
+    # a field set after that answer must be asked again, not passed on the old answer.
+    from tracker_daemon.daemon import validate_frame
+
+    frame = make_frame(head=True)
+    assert validate_frame(frame) is None and frame.numbers_finite()
+    out = make_output("vrchat", "127.0.0.1", rx.port)
+    out.send(frame)
+    bad = frame.world_positions.copy()
+    bad[5, 1] = np.nan
+    frame.world_positions = bad
+    assert not frame.numbers_finite() and validate_frame(frame) == "not finite"
+    out.send(frame)
+    frame.t = float("inf")
+    frame.world_positions = np.nan_to_num(bad)
+    assert validate_frame(frame) == "time not finite"
+    pkts = rx.wait_for(1)
+    pkts = rx.settle()
+    assert len(pkts) == 1 and out.stats.frames_sent == 1 and out.stats.frames_dropped_nonfinite == 1
+    out.close()
+
+
 def test_unreachable_destination_reported_once_never_raises(caplog):
     port = free_udp_port()  # nothing listens there: ICMP port unreachable -> ECONNREFUSED
     out = VMCOutput("127.0.0.1", port)

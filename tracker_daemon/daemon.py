@@ -37,7 +37,7 @@ from tracker_daemon.engines.reach import ReachStep
 from tracker_daemon.engines.reach_session import ReachSession, open_reach_session
 from tracker_daemon.kinematics.fk import forward_kinematics_frame, local_from_global
 from tracker_daemon.kinematics.skeleton import JOINT_NAMES, PARENTS, SPARSE_JOINTS
-from tracker_daemon.outputs.base import BodyFrame, Output, all_finite
+from tracker_daemon.outputs.base import BodyFrame, Output
 from tracker_daemon.outputs.bvh_recorder import BVHRecorder
 from tracker_daemon.pacer import Pacer, WindowsTimer
 from tracker_daemon.paths import REACH_GRAPH
@@ -71,8 +71,9 @@ class StatusSink(Protocol):
 
 def validate_frame(frame: BodyFrame) -> str | None:
     """None if the frame may go on the wire, else why not."""
-    if not all_finite(frame.local_rotations, frame.root_position, frame.world_positions, frame.world_rotations,
-                      frame.head_position, frame.head_rotation, frame.offsets):  # (one test for all; then which)
+    if not frame.numbers_finite():  # (one test for all, which the outputs' own reuses; then which)
+        if not math.isfinite(frame.t):
+            return "time not finite"
         if not frame.is_finite():  # (BodyFrame.is_finite: every array of the frame)
             return "not finite"
         if frame.head_position is not None and not np.all(np.isfinite(frame.head_position)):

@@ -20,7 +20,7 @@ convention (Unity's left-handed axes for VMC and VRChat) and sends.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -39,9 +39,25 @@ class BodyFrame:
     head_position: np.ndarray | None = None  # HMD-derived head joint, world (for VRChat alignment)
     head_rotation: np.ndarray | None = None
     names: tuple[str, ...] = JOINT_NAMES
+    _finite: bool | None = field(default=None, init=False, repr=False, compare=False)  # numbers_finite()'s answer
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        object.__setattr__(self, name, value)
+        if name != "_finite":  # a field set anew: numbers_finite() asks again
+            object.__setattr__(self, "_finite", None)
 
     def is_finite(self) -> bool:
         return all_finite(self.local_rotations, self.root_position, self.world_positions, self.world_rotations)
+
+    def numbers_finite(self) -> bool:
+        """Every number of the frame is finite: its time, pose, offsets and head fields. The daemon's check
+        and every output ask it of each frame; it is worked out once (setting a field asks again; the
+        arrays are not changed in place once the frame is built)."""
+        if self._finite is None:
+            self._finite = math.isfinite(self.t) and all_finite(
+                self.local_rotations, self.root_position, self.world_positions, self.world_rotations,
+                self.offsets, self.head_position, self.head_rotation)
+        return self._finite
 
 
 def all_finite(*arrays: Any) -> bool:

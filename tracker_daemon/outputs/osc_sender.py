@@ -33,7 +33,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from tracker_daemon.outputs.base import BodyFrame, all_finite
+from tracker_daemon.outputs.base import BodyFrame
 
 log = logging.getLogger(__name__)
 
@@ -340,10 +340,8 @@ class OSCOutput:
 
     @staticmethod
     def frame_is_finite(frame: BodyFrame) -> bool:
-        """Every number in the frame is finite (pose, offsets, time, head fields)."""
-        return math.isfinite(frame.t) and all_finite(
-            frame.local_rotations, frame.root_position, frame.world_positions, frame.world_rotations,
-            frame.offsets, frame.head_position, frame.head_rotation)
+        """Every number in the frame is finite (pose, offsets, time, head fields): BodyFrame.numbers_finite."""
+        return frame.numbers_finite()
 
     def _drop_nonfinite(self, frame: BodyFrame) -> None:
         self.stats.frames_dropped_nonfinite += 1
