@@ -192,6 +192,27 @@ def test_the_gate_refuses_non_finite_poses_that_claim_to_be_valid():
     assert list(ts.rejected) == [1, 0, 0, 1, 0, 0]
 
 
+def test_absurd_device_matrices_are_refused_without_numpy_warnings():
+    # A pose log or driver may hand any finite number: 1e308 overflows in the tests' products. The pose is
+    # refused as not a rotation and counted; numpy's own RuntimeWarnings must not reach the user's terminal.
+    import warnings
+
+    from tracker_daemon.tracking.gate import NOT_A_ROTATION
+
+    pos, rot = _tpose_sparse()
+    ts = TrackingState()
+    ts.update(0.0, pos, rot, np.ones(6, dtype=bool), np.tile(np.eye(3), (6, 1, 1)))
+    dev = np.tile(np.eye(3), (6, 1, 1))
+    dev[2] = 1e308
+    p = pos.copy()
+    p[4] = [1e308, 1e308, 1e308]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fp, _ = ts.update(1 / 60, p, rot, np.ones(6, dtype=bool), dev)
+    assert np.allclose(fp[[2, 4]], pos[[2, 4]])  # held where they were
+    assert ts.gate.refused[NOT_A_ROTATION][2] == 1 and list(ts.rejected) == [0, 0, 1, 0, 1, 0]
+
+
 def test_steady_low_passes_only_the_limbs_of_sensors_not_tracking():
     from tracker_daemon.kinematics.skeleton import JOINT_INDEX, LIMB_CHAINS, N_JOINTS
 

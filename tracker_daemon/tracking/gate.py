@@ -47,6 +47,18 @@ def finite_rows(a: np.ndarray) -> np.ndarray:
     return np.all(np.isfinite(a), axis=-1)
 
 
+def rotation_blocks(r: np.ndarray, tol: float) -> np.ndarray:
+    """(k, 3, 3) device rotation blocks -> (k,) True where one is a rotation: finite, orthonormal to ``tol``
+    (R^T R - I, entry by entry) and not a mirror (det > 0). The gate's test, and the calibration's."""
+    r = np.asarray(r, dtype=float)
+    fin = np.all(np.isfinite(r), axis=(-2, -1))
+    with np.errstate(invalid="ignore", over="ignore"):  # absurd entries (1e308) are refused, not warned about
+        r = np.where(fin[:, None, None], r, 0.0)
+        rtr = np.einsum("kji,kjl->kil", r, r) - _EYE3
+        det = np.linalg.det(r)
+        return fin & (np.abs(rtr).max(axis=(-2, -1)) <= tol) & (det > 0)
+
+
 @dataclass
 class GateLimits:
     room_m: float = 30.0
@@ -108,12 +120,8 @@ class PlausibilityGate:
             fin &= np.all(np.isfinite(r), axis=(-2, -1))
         refuse(~fin, NOT_FINITE)
         if device_rotations is not None:
-            with np.errstate(invalid="ignore"):
-                rtr = np.einsum("kji,kjl->kil", r, r) - np.eye(3)
-                det = np.linalg.det(np.where(np.isfinite(r), r, 0.0))
-            bad = (np.abs(rtr).max(axis=(-2, -1)) > lim.orthonormal_tol) | (det <= 0)
-            refuse(bad & fin, NOT_A_ROTATION)
-        with np.errstate(invalid="ignore"):
+            refuse(~rotation_blocks(r, lim.orthonormal_tol) & fin, NOT_A_ROTATION)
+        with np.errstate(invalid="ignore", over="ignore"):
             refuse(~(np.linalg.norm(np.where(fin[:, None], p, 0.0), axis=-1) <= lim.room_m), OUT_OF_ROOM)
         # The headset first: the body test measures from it, so a glitching headset must not
         # take the five body devices down with it.
@@ -121,7 +129,7 @@ class PlausibilityGate:
         head[HEAD] = ok[HEAD]
         self._speed(t, p, head, refuse)
         if ok[HEAD]:
-            with np.errstate(invalid="ignore"):
+            with np.errstate(invalid="ignore", over="ignore"):
                 far = np.linalg.norm(np.where(fin[:, None], p, 0.0) - p[HEAD], axis=-1) > lim.body_reach_m
             far[HEAD] = False
             refuse(far, OFF_BODY)
@@ -188,7 +196,7 @@ class PlausibilityGate:
         if not known.any():
             return
         dt = np.maximum(t - self._last_t, 0.0)
-        with np.errstate(invalid="ignore"):
+        with np.errstate(invalid="ignore", over="ignore"):
             far = known & (np.linalg.norm(p - self._last_p, axis=-1) > lim.max_speed_m_s * dt + lim.speed_slack_m)
         for k in np.flatnonzero(far):
             # Consistent with the track of refused poses? Then, after resync_s, believe it again.
