@@ -173,11 +173,16 @@ def matmul_rate(n: int = 512, iterations: int = 20) -> float:
 # --------------------------------------------------------------------------- inputs
 
 
+BENCH_CLIP = Path("dataset-2") / "dataset-2_walk_normal_001.bvh.gz"
+# the same clip, committed with the tests: the bench's inputs are the same on a clone without the dataset
+BUNDLED_DATA = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "bandai-namco"
+
+
 def bench_windows(window: int, n: int = 32):
-    """World-space sparse windows (n, W, 6, 3/4) and the skeleton: from the shared
-    mocap when it is there (a walk), else synthetic motion."""
-    f = DEFAULT_DATA / "dataset-2" / "dataset-2_walk_normal_001.bvh.gz"
-    if f.exists():
+    """World-space sparse windows (n, W, 6, 3/4) and the skeleton: from a walk of the mocap (the dataset's,
+    or its copy in the repository's test fixtures), else (an installed copy without either) synthetic motion."""
+    f = next((root / BENCH_CLIP for root in (DEFAULT_DATA, BUNDLED_DATA) if (root / BENCH_CLIP).exists()), None)
+    if f is not None:
         m = resample(load_canonical(f), 60.0)
         pos, rot = m.world()
         starts = np.linspace(0, m.n_frames - window, n).astype(int)

@@ -116,6 +116,3 @@ def test_config_paths_relative_to_the_file_and_cli_overrides(tmp_path):
     for key, bad in (("duration_s", float("nan")), ("hold_s", float("nan")), ("hold_s", -1.0), ("duration_s", 0.0)):
         with pytest.raises(ConfigError, match=rf"{key}: must be"):
             apply_overrides(cfg, **{key: bad})
-
-
-# --------------------------------------------------------------------------- status

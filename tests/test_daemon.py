@@ -71,10 +71,10 @@ def test_status_line_and_summary():
     assert late["samples"] == 4 and late["p50"] == pytest.approx(0.03, abs=0.011) and late["max"] == 4.0
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/statm: Linux only")
 def test_rss_is_read_on_linux():
-    if sys.platform.startswith("linux"):
-        r = rss_bytes()
-        assert r is not None and 10 * 2**20 < r < 10 * 2**30
+    r = rss_bytes()
+    assert r is not None and 10 * 2**20 < r < 10 * 2**30
 
 
 # --------------------------------------------------------------------------- frames, engine, BVH

@@ -113,8 +113,11 @@ def test_refuses_a_reach_field_that_does_not_match_the_graph(onnx_model, tmp_pat
     """Metadata 'reach' and the graph's reach_weight input go together (a file edited or mixed up)."""
     has_reach = bool(OnnxPoseEngine(onnx_model["dir"]).reach_settings)
     settings = {"legs": True, "head_passes": 3, "twist_share": 0.5}
-    msg = _refusal(_copy_with(onnx_model, tmp_path, reach={} if has_reach else settings))
-    assert "reach" in msg
+    # (without the reach the smoothing goes too: it comes only with the reach, a refusal of its own)
+    msg = _refusal(_copy_with(onnx_model, tmp_path, reach={} if has_reach else settings, smoothing={}))
+    assert msg.startswith("sparseposer.onnx: graph inputs [") and msg.endswith("(files from different exports?)")
+    assert ("'reach_weight'" in msg.split(" do not match ")[0]) == has_reach  # the input without its metadata
+    assert "metadata 'reach' " + ("{}" if has_reach else json.dumps(settings)) in msg
 
 
 def test_missing_and_broken_files(tmp_path):

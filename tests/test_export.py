@@ -391,6 +391,8 @@ def test_cli_bench_writes_the_json(onnx_model, loaded, tmp_path):
                        timeout=300)
     assert r.returncode == 0, r.stderr
     res = json.loads(out.read_text())
+    # the walk clip, with or without the dataset (its copy in tests/fixtures), never the synthetic fallback
+    assert res["inputs"]["source"] == "dataset-2_walk_normal_001.bvh.gz"
     for k in ("torch_eager", "onnxruntime", "onnxruntime_network", "onnxruntime_full_window", "engine_infer"):
         assert res[k]["p50_ms"] > 0 and res[k]["p99_ms"] >= res[k]["p50_ms"]
     # the tick graph is the network and the tick's math around it: more MACs, and timed apart

@@ -18,7 +18,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import faults as F  # noqa: E402
 
 from tracker_daemon.backends.replay import ReplayBackend  # noqa: E402
-from tracker_daemon.daemon import MAX_ABS_POSITION_M  # noqa: E402
 from tracker_daemon.engines.onnx_engine import OnnxPoseEngine  # noqa: E402
 
 MAX_JUMP_M = 0.25  # the bound on any joint's per-frame motion under a fault
@@ -42,7 +41,7 @@ def clean(tmp) -> F.Replay:
 
 def _sane(run: F.Replay) -> None:
     assert np.all(np.isfinite(run.positions)) and np.all(np.isfinite(run.head))
-    assert np.abs(run.positions).max() < MAX_ABS_POSITION_M and np.abs(run.head).max() < MAX_ABS_POSITION_M
+    assert np.abs(run.positions).max() < 100.0 and np.abs(run.head).max() < 100.0  # metres: no body flung away
     assert F.max_jump(run.positions) <= MAX_JUMP_M
 
 

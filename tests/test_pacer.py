@@ -166,6 +166,3 @@ def test_pacer_real_clock_never_early():
         p.finish()
     assert slots[0] == 0 and all(b > a for a, b in zip(slots, slots[1:]))
     assert slots[-1] - p.missed == 29  # skipped slots are only those a (rare) stall made us miss
-
-
-# --------------------------------------------------------------------------- tracking loss

@@ -3,6 +3,7 @@ only name joints, files that are not humanoids, the warning for skipped joints t
 the commands that read BVH (synth, eval, train) with and without --joint-map."""
 from __future__ import annotations
 
+import json
 import logging
 import sys
 from pathlib import Path
@@ -285,7 +286,10 @@ def test_eval_reads_a_cmu_file_without_a_map(cmu_file, tmp_path, capsys):
 
     out = tmp_path / "m.json"
     assert eval_main(["--data", str(cmu_file), "--method", "ik", "--json", str(out)]) == 0
-    assert out.exists()
+    ik = json.loads(out.read_text())["ik"]
+    # the CMU rig read as the canonical body: the IK baseline's usual errors, not a body read wrongly
+    # (0.69 cm and 7.6 deg when written; a mis-mapped joint or axis is tens of cm and degrees)
+    assert 0.0 < ik["pos_cm"]["mean"] < 2.0 and 0.0 < ik["rot_deg"]["mean"] < 15.0 and ik["ee_cm"]["mean"] < 0.5
     bad = _write_subset(cmu_file, lambda n: "Hand" not in n and "Finger" not in n and "Thumb" not in n,
                         tmp_path / "handless.bvh")
     capsys.readouterr()
@@ -304,9 +308,12 @@ def test_train_reads_cmu_files_without_a_map(bundled_data_dir, tmp_path):
         express(load_canonical(c, builtin_map()), RIG["cmu_mb"], data / (c.name.split(".")[0] + ".bvh"))
     files = sorted(data.glob("*.bvh"))
     motions = load_motions(files, cache_dir=None)
+    assert len(files) == 5 and len(motions) == 5
     for f, m in zip(files, motions):
         assert m.fps == 60.0 and m.n_frames > 16
     assert train_main(["--data", str(data), "--out", str(tmp_path / "run"), "--max-steps", "2", "--batch-size", "16",
                        "--cache-dir", str(tmp_path / "cache"), "--val-windows", "16"]) == 0
-    assert (tmp_path / "run").is_dir()
+    from model.checkpoint import load_checkpoint
+
+    assert load_checkpoint(tmp_path / "run").step == 2  # it trained on them, not merely made the folder
 
