@@ -6,12 +6,47 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tracker_daemon.backends.base import FrameSample
+from calibration.errors import CalibrationError
+from tracker_daemon.backends.base import DeviceSample, FrameSample
 from tracker_daemon.kinematics import quat
+from tracker_daemon.tracking.gate import GateLimits, rotation_blocks
 from tracker_daemon.tracking.sensors import SENSORS, DeviceClass
 
 # The device classes that carry a sensor (headset, controllers, trackers); base stations and the rest are not averaged.
 TRACKED_CLASSES: tuple[DeviceClass, ...] = tuple(dict.fromkeys(s.device_class for s in SENSORS))
+# A pose the daemon's gate would refuse (its rotation block zero, scaled, sheared or mirrored) is not calibrated on.
+ROTATION_TOL = GateLimits().orthonormal_tol
+
+
+def tracked_samples(frames: list[FrameSample], not_rotations: dict[str, int] | None = None,
+                    ) -> dict[str, tuple[DeviceSample, list[np.ndarray]]]:
+    """Each tracked device over ``frames``, by serial: its last sample and its (3, 4) matrices, of the frames
+    where it was tracking with a rotation the daemon believes (the others counted in ``not_rotations``, by
+    serial). Two devices with one serial in a frame: :class:`CalibrationError` (the calibration, and the
+    daemon after it, tell the devices apart by serial)."""
+    last: dict[str, DeviceSample] = {}
+    mats_of: dict[str, list[np.ndarray]] = {}
+    for f in frames:
+        seen: dict[str, DeviceSample] = {}
+        tracking = [d for d in f.devices if d.device_class in TRACKED_CLASSES and d.ok]
+        for d in tracking:
+            other = seen.setdefault(d.serial, d)
+            if other is not d:
+                which = f"serial {d.serial!r}" if d.serial else "no serial number"
+                raise CalibrationError(
+                    f"devices {other.index} ({other.device_class}) and {d.index} ({d.device_class}) both report "
+                    f"{which}: devices are told apart by their serials (check the driver, or the log's 'serial')")
+        if not tracking:
+            continue
+        mats = np.array([d.matrix for d in tracking], dtype=float)
+        good = rotation_blocks(mats[:, :, :3], ROTATION_TOL)
+        for d, m, g in zip(tracking, mats, good):
+            if g:
+                last[d.serial] = d
+                mats_of.setdefault(d.serial, []).append(m)
+            elif not_rotations is not None:
+                not_rotations[d.serial] = not_rotations.get(d.serial, 0) + 1
+    return {serial: (last[serial], mats) for serial, mats in mats_of.items()}
 
 
 @dataclass
@@ -58,25 +93,20 @@ def _average_quats(qs: np.ndarray) -> np.ndarray:
     return m if m[0] >= 0 else -m
 
 
-def average_devices(frames: list[FrameSample], min_fraction: float = 0.5) -> tuple[dict[str, DevicePose], Stillness]:
+def average_devices(frames: list[FrameSample], min_fraction: float = 0.5, not_rotations: dict[str, int] | None = None,
+                    ) -> tuple[dict[str, DevicePose], Stillness]:
     """Average each tracked device (HMD, controllers, trackers) over ``frames``.
 
     A device counts when it was tracking in at least ``min_fraction`` of the
     frames; its invalid samples are left out. Returns the devices by serial and
-    how much each moved."""
-    samples: dict[str, list] = {}
-    info: dict[str, tuple[str, int, str | None]] = {}
-    for f in frames:
-        for d in f.devices:
-            if d.device_class not in TRACKED_CLASSES or not d.ok:
-                continue
-            samples.setdefault(d.serial, []).append(np.asarray(d.matrix, dtype=float))
-            info[d.serial] = (d.device_class, d.index, d.role)
+    how much each moved. Samples whose rotation block is not a rotation are left out too, and counted by
+    serial in ``not_rotations`` when given (:func:`tracked_samples`)."""
+    samples = tracked_samples(frames, not_rotations)
     out: dict[str, DevicePose] = {}
     pos_dev: dict[str, float] = {}
     ang_dev: dict[str, float] = {}
     n = max(len(frames), 1)
-    for serial, mats in samples.items():
+    for serial, (last, mats) in samples.items():
         if len(mats) < min_fraction * n:
             continue
         m = np.stack(mats)
@@ -84,8 +114,8 @@ def average_devices(frames: list[FrameSample], min_fraction: float = 0.5) -> tup
         q = quat.from_matrix(m[:, :, :3])
         pm = p.mean(axis=0)
         qm = _average_quats(q)
-        cls, idx, role = info[serial]
-        out[serial] = DevicePose(serial=serial, device_class=cls, index=idx, openvr_role=role, position=pm, rotation=qm)
+        out[serial] = DevicePose(serial=serial, device_class=last.device_class, index=last.index,
+                                 openvr_role=last.role, position=pm, rotation=qm)
         pos_dev[serial] = float(np.max(np.linalg.norm(p - pm, axis=1)))
         ang_dev[serial] = float(np.degrees(np.max(quat.angle_between(q, qm[None]))))
     return out, Stillness(pos_dev, ang_dev)

@@ -22,7 +22,7 @@ from typing import Callable
 
 import numpy as np
 
-from calibration.devices import TRACKED_CLASSES, average_devices
+from calibration.devices import average_devices, tracked_samples
 from calibration.errors import CalibrationError
 from calibration.fit import CalibrationResult, solve
 from calibration.roles import CALIBRATION_ORDER
@@ -206,12 +206,16 @@ class CalibrationSession:
                 frames.append(f)
             win = [f for f in frames if start <= f.t <= end]
             if win:
-                devices, still = average_devices(win)
+                not_rotations: dict[str, int] = {}
+                devices, still = average_devices(win, not_rotations=not_rotations)
                 if devices and still.is_still(cfg.max_motion_m, cfg.max_motion_deg):
                     self.window = win
                     pivots = self._pivot_step(end, [f for f in frames if f.t > end], ended)
-                    return solve(devices, overrides=cfg.overrides, height=cfg.height,
-                                 arm_span=cfg.arm_span, force=cfg.force, pivot_frames=pivots)
+                    try:
+                        return solve(devices, overrides=cfg.overrides, height=cfg.height,
+                                     arm_span=cfg.arm_span, force=cfg.force, pivot_frames=pivots)
+                    except CalibrationError as e:
+                        raise _with_unusable(e, not_rotations, devices, len(win)) from None
                 if devices:
                     w = still.worst()
                     if worst is None or w[1] < worst[1]:
@@ -249,16 +253,21 @@ class CalibrationSession:
             if f is None:
                 break
             frames.append(f)
-        by_serial: dict[str, list[np.ndarray]] = {}
-        for f in frames:
-            if f.t > t_end:
-                break
-            for d in f.devices:
-                if d.ok and d.device_class in TRACKED_CLASSES:
-                    by_serial.setdefault(d.serial, []).append(np.asarray(d.matrix, dtype=float))
-        self.pivot_frames = len([f for f in frames if f.t <= t_end])
+        step = [f for f in frames if f.t <= t_end]
+        self.pivot_frames = len(step)
         self.report("done")
-        return {k: np.array(v) for k, v in by_serial.items()}
+        return {k: np.array(mats) for k, (_, mats) in tracked_samples(step).items()}
+
+
+def _with_unusable(e: CalibrationError, not_rotations: dict[str, int], devices: dict, frames: int) -> CalibrationError:
+    """A failed solve, with the devices it never saw because their poses were not rotations (a device
+    missing for that reason is otherwise a puzzle: it is connected and tracking)."""
+    unusable = sorted(s for s in not_rotations if s not in devices)
+    if not unusable:
+        return e
+    which = ", ".join(f"{s or '(no serial)'} in {not_rotations[s]} of {frames} frames" for s in unusable)
+    return CalibrationError(f"{e}; tracking but left out, their rotation blocks not rotations (zero, scaled, sheared "
+                            f"or mirrored: a driver or log fault): {which}")
 
 
 def format_report(res: CalibrationResult) -> list[str]:

@@ -249,6 +249,49 @@ def test_missing_devices(frames0, synth_logs):
         calibrate(edit(frames0[:150], lost))
 
 
+def test_devices_whose_rotation_is_not_a_rotation_are_not_calibrated_on(frames0, synth_logs):
+    # The daemon's gate refuses such poses on every frame: calibrating on them would write offsets it never
+    # uses. Left out, the device is missing, and the error says why (it was connected and tracking).
+    gt = synth_logs[0][1]
+    s = serial_of(gt, "LeftHand")
+
+    def zero_rotation(d):
+        if d.serial == s:
+            m = np.array(d.matrix)
+            m[:, :3] = 0.0
+            d.matrix = m
+        return d
+
+    with pytest.raises(CalibrationError, match=rf"^missing device: no left-hand controller .*tracking but left out, "
+                                               rf"their rotation blocks not rotations .*: {s} in \d+ of \d+ frames$"):
+        calibrate(edit(frames0[:150], zero_rotation))
+    # one mirrored sample among good ones is left out of the average and counted, not fatal
+    from calibration.devices import tracked_samples
+
+    frames = frames0[:60]
+    mirrored = np.array(next(d for d in frames[40].devices if d.serial == s).matrix)
+    mirrored[:, 0] *= -1.0
+    frames = edit(frames, lambda d: d)  # copies
+    next(d for d in frames[40].devices if d.serial == s).matrix = mirrored
+    counts: dict[str, int] = {}
+    kept = tracked_samples(frames, counts)[s][1]
+    assert counts == {s: 1} and len(kept) == 59 and not any(np.array_equal(m, mirrored) for m in kept)
+
+
+def test_two_devices_with_one_serial_are_refused(frames0, synth_logs):
+    gt = synth_logs[0][1]
+    feet = {serial_of(gt, "LeftFoot"), serial_of(gt, "RightFoot")}
+
+    def no_serial(d):
+        if d.serial in feet:
+            d.serial = ""
+        return d
+
+    with pytest.raises(CalibrationError, match=r"^devices \d+ \(GenericTracker\) and \d+ \(GenericTracker\) both "
+                                               r"report no serial number: devices are told apart by their serials"):
+        calibrate(edit(frames0[:150], no_serial))
+
+
 def test_two_devices_fighting_for_a_role(frames0, synth_logs):
     gt = synth_logs[0][1]
     s = serial_of(gt, "RightHand")
