@@ -90,15 +90,16 @@ def agree(flag: bool, value: float, d: Dist) -> tuple[bool, float]:
 
 def replicas_agree(modules: list[nn.Module], d: Dist, tol: float = 1e-5) -> bool:
     """Whether every rank holds the same weights (a collective): the check that the gradients
-    were averaged, since each rank trains on batches of its own."""
+    were averaged, since each rank trains on batches of its own. Weight by weight (a few MB, at
+    each checkpoint): a difference that a tensor's sum hides (one weight up, another down) counts."""
     if not d.enabled:
         return True
-    sums = torch.stack([p.detach().double().sum() for m in modules for p in m.parameters()]).to(d.device)
-    hi, lo = sums.clone(), -sums
+    w = torch.cat([p.detach().double().reshape(-1) for m in modules for p in m.parameters()]).to(d.device)
+    hi, lo = w.clone(), -w
     dist.all_reduce(hi, op=dist.ReduceOp.MAX)
     dist.all_reduce(lo, op=dist.ReduceOp.MAX)
-    spread = float((hi + lo).abs().max())  # max - min over ranks, per parameter tensor
-    return spread <= tol * max(1.0, float(sums.abs().max()))
+    spread = float((hi + lo).abs().max())  # max - min over ranks, per weight
+    return spread <= tol * max(1.0, float(w.abs().max()))
 
 
 def broadcast(obj, d: Dist):

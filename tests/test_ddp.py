@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -57,3 +58,17 @@ def test_a_batch_that_does_not_split_over_the_processes_is_refused(tmp_path, bun
                    "--cache-dir", str(tmp_path / "cache")], tmp_path)
     assert r.returncode != 0
     assert "batch size 15 is not a multiple of temporal_frames 1 x 2 processes" in r.stderr
+
+
+@pytest.mark.parametrize("differ", [False, True])
+def test_the_in_sync_check_sees_one_weight_apart(tmp_path, differ):
+    # The check behind "ranks_in_sync": weights that differ on one rank, with every tensor's sum the same
+    # (one weight up, another down), must not pass as in sync; identical replicas must.
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+           str(REPO / "tests" / "ddp_replicas_probe.py"), *(["differ"] if differ else [])]
+    r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    answers = sorted(re.findall(r"rank (\d) agree (True|False)", r.stdout))  # (the ranks' lines may run together)
+    assert answers == [(str(k), str(not differ)) for k in (0, 1)], r.stdout
+
