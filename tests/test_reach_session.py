@@ -4,14 +4,16 @@ engine): it is the numpy step of today's code (re-export it after changing engin
 missing or foreign file costs speed, never the body."""
 from __future__ import annotations
 
+import json
 import logging
 
 import numpy as np
+import onnx
 import pytest
+from onnx import TensorProto, helper, numpy_helper
 from test_reach import _pose
 from test_reach_graph import ROOT, _error, _replay, _targets
 
-import tracker_daemon.daemon as daemon_module
 from tracker_daemon.engines.ik_engine import IKPoseEngine
 from tracker_daemon.engines.onnx_engine import OnnxPoseEngine
 from tracker_daemon.engines.reach import ReachStep
@@ -20,7 +22,7 @@ from tracker_daemon.engines.reach_session import (
     ReachSession,
     open_reach_session,
 )
-from tracker_daemon.kinematics.skeleton import REFERENCE_OFFSETS
+from tracker_daemon.kinematics.skeleton import N_JOINTS, REFERENCE_OFFSETS
 from tracker_daemon.paths import DEFAULT_MODEL_DIR, REACH_GRAPH
 
 
@@ -82,7 +84,42 @@ def test_a_missing_or_foreign_reach_graph_falls_back_to_numpy_with_a_warning(tmp
     assert open_reach_session(model) is None and open_reach_session(None) is None
 
 
-def test_the_daemon_reaches_from_a_steadied_pose_through_the_reach_graph(monkeypatch, caplog):
+def _reach_graph_with(path, **settings):
+    """A copy of the shipped reach graph whose metadata says it solves with ``settings`` changed."""
+    m = onnx.load(str(REACH_GRAPH))
+    for prop in m.metadata_props:
+        if prop.key == "reach":
+            prop.value = json.dumps({**json.loads(prop.value), **settings}, sort_keys=True)
+    onnx.save(m, str(path))
+    return path
+
+
+def _failing_reach_graph(path):
+    """A reach graph file onnxruntime loads (the inputs, the output, the metadata of the shipped one) but that
+    fails on every run: it gathers a row past the end of the pose, at an index only known at run time."""
+    T = TensorProto.DOUBLE
+    inputs = [helper.make_tensor_value_info(n, T, shape) for n, shape in
+              (("local", [N_JOINTS, 4]), ("target_pos", [6, 3]), ("target_rot", [6, 4]), ("offsets", [N_JOINTS, 3]),
+               ("weight", [6]))]
+    nodes = [helper.make_node("ReduceSum", ["weight"], ["total"], keepdims=0),
+             helper.make_node("Cast", ["total"], ["whole"], to=TensorProto.INT64),
+             helper.make_node("Add", ["whole", "past_the_end"], ["row"]),
+             helper.make_node("Gather", ["local", "row"], ["picked"], axis=0),
+             helper.make_node("Expand", ["picked", "pose_shape"], ["local_rotations"])]
+    graph = helper.make_graph(nodes, "failing_reach", inputs,
+                              [helper.make_tensor_value_info("local_rotations", T, [N_JOINTS, 4])],
+                              initializer=[numpy_helper.from_array(np.array(1000, dtype=np.int64), "past_the_end"),
+                                           numpy_helper.from_array(np.array([N_JOINTS, 4], dtype=np.int64),
+                                                                   "pose_shape")])
+    m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    m.ir_version = 9
+    for prop in onnx.load(str(REACH_GRAPH)).metadata_props:
+        m.metadata_props.add(key=prop.key, value=prop.value)
+    onnx.save(m, str(path))
+    return path
+
+
+def test_the_daemon_reaches_from_a_steadied_pose_through_the_reach_graph(tmp_path, caplog):
     """Where the tracking state or the calibration hold changed the engine's pose (the varied log's short
     losses and its T-pose), the engine graph's reach (from its own pose) does not serve: the daemon reaches
     from the changed pose through the shipped reach graph, one session.run, not numpy's step. The same
@@ -96,35 +133,20 @@ def test_the_daemon_reaches_from_a_steadied_pose_through_the_reach_graph(monkeyp
     err = max(float(np.abs(a - b).max()) for a, b in zip(g_frames, n_frames) if a is not None)
     assert err < 1e-6  # metres
 
-    real_open = daemon_module.open_reach_session
-
-    def other_settings(path):
-        s = real_open(path)
-        s.settings = {**s.settings, "head_passes": 2}
-        return s
-
-    monkeypatch.setattr(daemon_module, "open_reach_session", other_settings)
-    d, _ = _replay(OnnxPoseEngine())
+    # a reach graph that solves with other settings (exported before the reach step changed): numpy's step
+    d, _ = _replay(OnnxPoseEngine(), reach_graph=_reach_graph_with(tmp_path / "other.onnx", head_passes=2))
     assert d.reach_after is None and d.reach_after_ticks == 0 and d.reach_graph_ticks == graph.reach_graph_ticks
 
-    def failing(path):  # a graph that cannot run: numpy's step, the same frames, said once
-        s = real_open(path)
-
-        def boom(*args):
-            raise RuntimeError("onnxruntime failed\nsecond line")
-
-        s.solve = boom
-        return s
-
-    monkeypatch.setattr(daemon_module, "open_reach_session", failing)
+    # a graph that loads, has the settings, and fails in onnxruntime on every run: numpy's step, the same
+    # frames, said once
     with caplog.at_level(logging.WARNING):
-        d, f_frames = _replay(OnnxPoseEngine())
+        d, f_frames = _replay(OnnxPoseEngine(), reach_graph=_failing_reach_graph(tmp_path / "failing.onnx"))
     assert d.reach_after is not None and d.reach_after_ticks == 0
     assert max(float(np.abs(a - b).max()) for a, b in zip(f_frames, n_frames) if a is not None) < 1e-9
     said = [r.getMessage() for r in caplog.records if "the reach graph failed" in r.getMessage()]
-    assert len(said) == 1 and "(RuntimeError: onnxruntime failed); numpy's reach step instead" in said[0]
+    assert len(said) == 1 and "failing.onnx: the reach graph failed (" in said[0]
+    assert said[0].endswith("); numpy's reach step instead (reported once)") and "\n" not in said[0]
     caplog.clear()
-    monkeypatch.setattr(daemon_module, "open_reach_session", real_open)
     with caplog.at_level(logging.WARNING):
         d, frames = _replay(OnnxPoseEngine(), reach_graph=REACH_GRAPH.with_name("none.onnx"))
     assert d.reach_after is None and d.reach_after_ticks == 0 and "none.onnx: no reach graph there" in caplog.text
