@@ -19,7 +19,10 @@ import faults as F  # noqa: E402
 from calibration.file import CalibrationFileError, load_calibration  # noqa: E402
 from tracker_daemon.app.config import DaemonConfig  # noqa: E402
 from tracker_daemon.app.errors import UserError  # noqa: E402
-from tracker_daemon.app.session import finish, make_engine  # noqa: E402
+from tracker_daemon.app.session import calibrate_from_stream, finish, make_engine  # noqa: E402
+from tracker_daemon.backends.replay import ReplayBackend  # noqa: E402
+from tracker_daemon.daemon import Daemon  # noqa: E402
+from tracker_daemon.engines.ik_engine import IKPoseEngine  # noqa: E402
 from tracker_daemon.backends.poselog import read_poselog  # noqa: E402
 from tracker_daemon.files.atomic import write_atomic  # noqa: E402
 from tracker_daemon.files.destination_lock import DestinationLock, claim_destinations  # noqa: E402
@@ -93,19 +96,19 @@ def test_the_atomic_writer_never_replaces_a_device_node():
 
 
 def test_statistics_that_cannot_be_written_are_still_printed_and_the_real_target_named(tmp_path, capsys):
-    class _Daemon:  # what finish() reads of a daemon: its summary
-        def summary(self):
-            return {"ticks": 10, "duration_s": 1.0, "rate_hz": 60.0, "target_rate_hz": 60.0,
-                    "tick_ms": {"p50": 1, "p99": 2, "max": 3}, "overruns": 0, "cpu_ms_per_tick": 1.0}
-
+    backend = ReplayBackend(REPO / "examples" / "walk.jsonl.gz", realtime=False)
+    backend.open()
+    calibration, _ = calibrate_from_stream(backend)
+    daemon = Daemon(backend, calibration, IKPoseEngine(), [], paced=False)
+    daemon.run(max_ticks=10)
     blocker = tmp_path / "not-a-folder"
     blocker.write_text("")
     target = blocker / "stats.json"
     cfg = DaemonConfig(stats_json=str(target))
     with pytest.raises(UserError) as e:
-        finish(_Daemon(), cfg, None)
+        finish(daemon, cfg, None)
     assert str(target) in str(e.value) and ".tmp" not in str(e.value)
-    assert "frames 10 in 1.0 s" in capsys.readouterr().out  # printed before the write failed
+    assert "frames 10 in " in capsys.readouterr().out  # printed before the write failed
 
 
 def test_skipped_lines_are_counted_not_logged_one_by_one(tmp_path, caplog):
@@ -152,9 +155,7 @@ def test_a_second_sender_to_the_same_destination_is_told_once(tmp_path, caplog):
     first = DestinationLock("127.0.0.1:9000", folder=tmp_path)
     assert first.acquire()
     caplog.set_level(logging.WARNING)
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr("tracker_daemon.files.destination_lock.lock_folder", lambda: tmp_path)
-        locks = claim_destinations(["127.0.0.1:9000", "127.0.0.1:9000", "127.0.0.1:39539"])
+    locks = claim_destinations(["127.0.0.1:9000", "127.0.0.1:9000", "127.0.0.1:39539"], folder=tmp_path)
     assert [lk.destination for lk in locks] == ["127.0.0.1:39539"]
     assert sum("already streaming to 127.0.0.1:9000" in r.getMessage() for r in caplog.records) == 1
     first.release()

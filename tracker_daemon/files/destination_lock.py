@@ -61,11 +61,12 @@ class DestinationLock:
         self.held = False
 
 
-def claim_destinations(destinations: list[str]) -> list[DestinationLock]:
-    """Take a lock for each destination; warn once for each that another daemon streams to."""
+def claim_destinations(destinations: list[str], folder: Path | None = None) -> list[DestinationLock]:
+    """Take a lock for each destination (in ``folder``, default :func:`lock_folder`); warn once for each
+    that another daemon streams to."""
     locks = []
     for dest in dict.fromkeys(d for d in destinations if d):
-        lock = DestinationLock(dest)
+        lock = DestinationLock(dest, folder=folder)
         if lock.acquire():
             locks.append(lock)
         else:
