@@ -90,21 +90,17 @@ def test_fk_of_one_frame_equals_the_reference_fk():
         assert np.allclose(p1, p2, atol=1e-12) and np.allclose(q1, q2, atol=1e-12)
 
 
-class NaNEngine:
-    """An engine that goes bad every few frames (tests the wire guard)."""
-
-    window = 64
+class NaNEngine(IKPoseEngine):
+    """The real IK engine, made to go bad every few frames (tests the wire guard): a NaN joint, a whole NaN
+    pose, an exception."""
 
     def __init__(self):
+        super().__init__()
         self.n = 0
-
-    def set_skeleton(self, offsets):
-        pass
 
     def infer(self, sp, sr):
         self.n += 1
-        loc = quat.identity((N_JOINTS,))
-        loc[0] = sr[-1, 0]
+        loc = np.array(super().infer(sp, sr), dtype=float)
         if self.n % 5 == 0:
             loc[7] = np.nan
         if self.n % 11 == 0:
