@@ -7,6 +7,7 @@ forearms, neck and chest swaying. Every bad input gets its message checked.
 from __future__ import annotations
 
 import copy
+import os
 from pathlib import Path
 
 import numpy as np
@@ -486,6 +487,34 @@ def test_cli_overwrites_only_on_success(synth_logs, frames0, tmp_path, capsys):
     assert not list(tmp_path.glob(".cal.yaml.*"))
     assert _cli("--log", str(tmp_path / "nope.jsonl"), "--out", str(out)) == 2
     assert config_dir().name == "sparseposer"
+
+
+def test_calibrate_then_run_with_the_default_calibration_file(tmp_path):
+    # The two commands a user runs, with no paths given: calibrate writes to the per-user folder
+    # (%APPDATA%\\sparseposer on Windows, else $XDG_CONFIG_HOME/sparseposer), and run reads it from there.
+    import subprocess
+    import sys
+
+    env = {**os.environ, "XDG_CONFIG_HOME": str(tmp_path / "xdg"), "APPDATA": str(tmp_path / "appdata")}
+    base = tmp_path / ("appdata" if sys.platform.startswith("win") else "xdg")
+    walk = Path(__file__).resolve().parents[1] / "examples" / "walk.jsonl.gz"
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "tracker_daemon", *args], env=env, capture_output=True,
+                              text=True, timeout=300)
+
+    run = ("run", "--log", str(walk), "--fast", "--duration", "1", "--output", "none", "--quiet")
+    before = cli(*run)
+    assert before.returncode == 2
+    assert before.stderr.strip().endswith(f"{base / 'sparseposer' / 'calibration.yaml'}: no calibration file: stand "
+                                          "in a T-pose and run `sparseposer-daemon calibrate`")
+    r = cli("calibrate", "--log", str(walk), "--countdown", "1")
+    assert r.returncode == 0, r.stderr
+    written = base / "sparseposer" / "calibration.yaml"
+    assert f"wrote {written}" in r.stdout + r.stderr and load_calibration(written).devices
+    after = cli(*run)
+    assert after.returncode == 0, after.stderr
+    assert "frames " in after.stdout
 
 
 def test_cli_rejects_bad_numbers_in_one_line(synth_logs, tmp_path, capsys):
