@@ -207,6 +207,9 @@ def load_calibration(path: str | Path) -> Calibration:
     for k, x in dims_doc.items():
         if not _is_finite_number(x):
             raise CalibrationFileError(path, f"dimensions.{k}", f"must be a number, found {x!r}")
+        if not 0.0 < float(x) <= 5.0:  # metres (height, spans) or scales near 1: what calibrate writes
+            raise CalibrationFileError(path, f"dimensions.{k}", f"must be a positive length or scale (at most 5), "
+                                                                 f"found {x!r}")
         dims[str(k)] = float(x)
     pl = _table(path, "placement", doc.get("placement", {"root": [0, 0, 0], "yaw_deg": 0}))
     root = _numbers(path, "placement.root", pl.get("root", [0, 0, 0]), 3)

@@ -436,6 +436,8 @@ def test_bad_calibration_files(synth_logs, tmp_path):
     cases.append((d, r"placement\.root: more than 1 km"))
     d = copy.deepcopy(doc); d["devices"]["RightHand"]["pivot"] = "yes"
     cases.append((d, r"devices\.RightHand\.pivot: must be a mapping, found str"))
+    d = copy.deepcopy(doc); d["dimensions"]["height"] = -1
+    cases.append((d, r"dimensions\.height: must be a positive length or scale \(at most 5\), found -1"))
     for i, (d, msg) in enumerate(cases):
         p = _write_doc(tmp_path / ("v2.yaml" if i == 0 else f"bad{i}.yaml"), d)
         with pytest.raises(CalibrationFileError, match=msg) as e:
