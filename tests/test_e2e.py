@@ -402,7 +402,7 @@ def test_long_tracking_loss_is_announced_once_and_resumes_without_a_jump(tmp_pat
     assert jump < true_jump + JUMP_SLACK_M
     # during the loss the hand stays with the body: within arm's reach of the hips
     during = np.flatnonzero((gi >= LOST_FROM + 40) & (gi < LOST_TO))
-    assert len(during) > 60  # a second and more of the loss was received
+    assert len(during) == LOST_TO - LOST_FROM - 40  # every frame of that stretch was received
     for i in during:
         p = vmc_world_positions(run.vmc[i])
         assert np.linalg.norm(p[JOINT_INDEX["LeftHand"]] - p[JOINT_INDEX["Hips"]]) < 1.0
