@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -28,7 +29,7 @@ from tracker_daemon.kinematics.skeleton import (  # noqa: E402
     REFERENCE_OFFSETS,
 )
 from tracker_daemon.outputs import make_output  # noqa: E402
-from tracker_daemon.stats import LatencyHistogram, TickStats, rss_bytes  # noqa: E402
+from tracker_daemon.stats import LatencyHistogram, TickStats, host_steal_seconds, rss_bytes  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 WALK = REPO / "examples" / "walk.jsonl.gz"
@@ -75,6 +76,21 @@ def test_status_line_and_summary():
 def test_rss_is_read_on_linux():
     r = rss_bytes()
     assert r is not None and 10 * 2**20 < r < 10 * 2**30
+
+
+def test_host_steal_is_the_eighth_column_of_the_cpu_line(tmp_path):
+    """The steal column of /proc/stat's first line, in seconds; None where the line has no such column (kernels
+    before 2.6.11) or the file is not there (Windows, macOS)."""
+    stat = tmp_path / "stat"
+    stat.write_text("cpu  64766 0 6830 168610 267 0 217 5565 0 0\ncpu0 32000 0 3400 84000 130 0 100 2800 0 0\n")
+    if hasattr(os, "sysconf"):
+        assert host_steal_seconds(stat) == pytest.approx(5565 / os.sysconf("SC_CLK_TCK"))
+    stat.write_text("cpu  64766 0 6830 168610 267 0 217\n")
+    assert host_steal_seconds(stat) is None
+    assert host_steal_seconds(tmp_path / "missing") is None
+    if sys.platform.startswith("linux"):
+        a = host_steal_seconds()
+        assert a is not None and 0 <= a <= host_steal_seconds()
 
 
 # --------------------------------------------------------------------------- frames, engine, BVH

@@ -268,3 +268,14 @@ def test_realtime_bench_reports_the_wake_ups_and_the_windows_spread(tmp_path):
     for key in ("tick_ms_p50", "tick_ms_p99", "graph_ms_p50", "graph_ms_p99"):
         assert 0 < w[key]["min"] <= w[key]["median"] <= w[key]["max"], key
     assert w["tick_ms_p99"]["max"] <= res["tick_ms"]["max"] and w["graph_ms_p50"]["max"] <= w["tick_ms_p50"]["max"]
+    # each window's own numbers, for finding the slow ones: the spread above is theirs
+    assert len(w["each"]["tick_ms_p99"]) == len(w["each"]["graph_ms_p50"]) == 2
+    assert max(w["each"]["tick_ms_p99"]) == w["tick_ms_p99"]["max"]
+    steal = res["machine"]["host_steal"]
+    if sys.platform.startswith("linux"):  # /proc/stat: the time the hypervisor gave to other guests
+        assert 0 <= steal["seconds"] <= res["duration_s"] * res["machine"]["cpus"] + 0.5
+        assert 0 <= steal["percent_of_all_cpus"] <= 100
+        assert len(w["each"]["steal_ms"]) == 2 and min(w["each"]["steal_ms"]) >= 0
+        assert sum(w["each"]["steal_ms"]) <= 1000 * steal["seconds"] + 1e-6
+    else:
+        assert steal is None and "steal_ms" not in w

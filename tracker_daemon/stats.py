@@ -10,7 +10,8 @@ VMs a tenth of a millisecond, too dear to read every tick).
 
 Resident memory: ``/proc/self/statm`` on Linux, the working set from
 ``K32GetProcessMemoryInfo`` on Windows (through ctypes: no psutil needed),
-``resource.getrusage`` maxrss elsewhere on POSIX (peak, not current).
+``resource.getrusage`` maxrss elsewhere on POSIX (peak, not current). Time stolen by a
+hypervisor (:func:`host_steal_seconds`): ``/proc/stat`` on Linux, for the benchmarks.
 """
 
 from __future__ import annotations
@@ -48,6 +49,21 @@ def rss_bytes() -> int | None:
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         return int(peak) if sys.platform == "darwin" else int(peak) * 1024
     except (ImportError, OSError, ValueError):
+        return None
+
+
+def host_steal_seconds(stat_path: str | Path = "/proc/stat") -> float | None:
+    """CPU time the hypervisor gave to others while this machine's vCPUs wanted to run (all vCPUs,
+    seconds since boot): the ``steal`` column of Linux's ``/proc/stat``. None where there is no such file
+    or column (Windows, macOS, bare kernels before 2.6.11). On a VM it tells the machine's noise apart
+    from the daemon's own cost: a tick that ends late while steal grows lost its core to a neighbour."""
+    try:
+        with open(stat_path, encoding="ascii", errors="replace") as f:
+            fields = f.readline().split()
+        if len(fields) < 9 or fields[0] != "cpu":
+            return None
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, AttributeError):
         return None
 
 

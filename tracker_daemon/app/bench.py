@@ -35,7 +35,7 @@ from tracker_daemon.backends.factory import make_backend
 from tracker_daemon.daemon import Daemon
 from tracker_daemon.engines.smoothing import chain_smoothing
 from tracker_daemon.files.atomic import check_output_path
-from tracker_daemon.stats import rss_bytes, write_json_atomic
+from tracker_daemon.stats import host_steal_seconds, rss_bytes, write_json_atomic
 
 
 def add_bench_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -62,20 +62,47 @@ def add_bench_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
     return p
 
 
-def _windows(lat: np.ndarray, graph: np.ndarray, size: int) -> dict | None:
+def _spread(v: np.ndarray) -> dict:
+    return {"min": round(float(v.min()), 3), "median": round(float(np.median(v)), 3), "max": round(float(v.max()), 3)}
+
+
+def _windows(lat: np.ndarray, graph: np.ndarray, size: int, steal_ms: np.ndarray | None = None) -> dict | None:
     """The run cut into windows of ``size`` ticks (5 s): the spread of their p50s and p99s, of the tick and of
-    the graph alone. The graph's work is the same every tick, so where its windows spread the machine moved."""
+    the graph alone, and each window's tick p99, graph p50 and (where the platform tells it) the time the host
+    stole from the vCPUs in it. The graph's work is the same every tick, so where its windows spread the machine
+    moved; where the slow windows are the ones with steal, a neighbour on the host had the cores."""
     n = len(lat) // size
     if n < 2:
         return None
     out: dict = {"windows": n, "ticks_each": size}
+    each: dict = {}
     for name, a in (("tick_ms", lat), ("graph_ms", graph)):
         w = a[: n * size].reshape(n, size)
         for q in (50, 99):
             v = np.percentile(w, q, axis=1)
-            out[f"{name}_p{q}"] = {"min": round(float(v.min()), 3), "median": round(float(np.median(v)), 3),
-                                   "max": round(float(v.max()), 3)}
+            out[f"{name}_p{q}"] = _spread(v)
+            if (name, q) in (("tick_ms", 99), ("graph_ms", 50)):
+                each[f"{name}_p{q}"] = [round(float(x), 3) for x in v]
+    if steal_ms is not None and len(steal_ms) >= n:
+        out["steal_ms"] = _spread(steal_ms[:n])
+        each["steal_ms"] = [round(float(x), 1) for x in steal_ms[:n]]
+    out["each"] = each
     return out
+
+
+def _steal_per_window(cumulative_s: np.ndarray, start_s: float, samples_per_window: int) -> np.ndarray:
+    """Steal (ms) in each window, from the cumulative steal sampled once a second (sample j after tick (j+1)*rate)."""
+    ends = cumulative_s[samples_per_window - 1 :: samples_per_window]
+    starts = np.concatenate([[start_s], ends[:-1]])
+    return 1000.0 * (ends - starts)
+
+
+def _steal_summary(start_s: float | None, end_s: float | None, elapsed_s: float) -> dict | None:
+    if start_s is None or end_s is None or elapsed_s <= 0:
+        return None
+    stolen = max(end_s - start_s, 0.0)
+    return {"seconds": round(stolen, 3),
+            "percent_of_all_cpus": round(100.0 * stolen / (elapsed_s * (os.cpu_count() or 1)), 2)}
 
 
 def _cpu_model() -> str:
@@ -129,7 +156,9 @@ def run_bench(args: argparse.Namespace) -> int:
     cap = (max_ticks + 1000) if max_ticks else 200_000
     lat, graph = np.zeros(cap), np.zeros(cap)
     rss_el, rss_mb = np.zeros(cap // 60 + 2), np.zeros(cap // 60 + 2)
-    state = {"cpu": time.process_time(), "t0": time.perf_counter(), "n": 0, "m": 0}
+    steal_s = np.zeros(cap // 60 + 2)  # the host's steal (Linux), cumulative, sampled with the memory
+    steal_start = host_steal_seconds()
+    state = {"cpu": time.process_time(), "t0": time.perf_counter(), "n": 0, "m": 0, "s": 0}
     every = max(int(args.rate), 1)  # once a second at the tick rate, as the daemon samples its CPU
 
     def on_tick(r) -> None:
@@ -140,6 +169,11 @@ def run_bench(args: argparse.Namespace) -> int:
         graph[i] = r.graph_ms
         state["n"] = i + 1
         if (i + 1) % every == 0:
+            if steal_start is not None and state["s"] < len(steal_s):
+                v = host_steal_seconds()
+                if v is not None:
+                    steal_s[state["s"]] = v
+                    state["s"] += 1
             rss = rss_bytes()
             if rss is not None and state["m"] < len(rss_mb):
                 rss_el[state["m"]] = daemon.tick_end - state["t0"]  # the tick's own clock read
@@ -154,6 +188,7 @@ def run_bench(args: argparse.Namespace) -> int:
         try:
             state["t0"] = time.perf_counter()
             state["cpu"] = time.process_time()
+            steal_start = host_steal_seconds()
             if args.realtime:
                 daemon.run(duration_s=args.duration)
             else:
@@ -163,6 +198,7 @@ def run_bench(args: argparse.Namespace) -> int:
             for s in sinks:
                 s.close()
     cpu_total_ms = (time.process_time() - state["cpu"]) * 1000.0
+    steal_end = host_steal_seconds()
     st = daemon.stats
     n = min(state["n"], cap)
     if not n:
@@ -191,7 +227,10 @@ def run_bench(args: argparse.Namespace) -> int:
         "cpu_ms_per_tick": {"mean": round(cpu_total_ms / len(lat_a), 3), **st.cpu.as_dict()},  # sampled once a second
         # how late the pacer woke for the deadlines: what a sensor sample waits beyond its slot
         "wake_late_ms": st.late.as_dict() if args.realtime else None,
-        "windows_5s": _windows(lat_a, graph_a, int(round(5 * args.rate))) if args.realtime else None,
+        "windows_5s": _windows(lat_a, graph_a, int(round(5 * args.rate)),
+                               _steal_per_window(steal_s[: state["s"]], steal_start, 5)
+                               if steal_start is not None and state["s"] >= 5 and every == int(round(args.rate))
+                               else None) if args.realtime else None,
         "cpu_percent_of_one_core": round(100.0 * cpu_total_ms / (1000.0 * st.elapsed()), 1)
         if st.elapsed() > 0 else None,
         "tick_over_graph_p50": round(pct(lat_a, 50) / pct(graph_a, 50), 2) if pct(graph_a, 50) > 0 else None,
@@ -206,7 +245,9 @@ def run_bench(args: argparse.Namespace) -> int:
         "log": str(log_path),
         "loops": getattr(backend, "loops", 0),
         "machine": {"cpu": _cpu_model(), "platform": platform.platform(), "python": platform.python_version(),
-                    "cpus": os.cpu_count(), "load_avg": list(os.getloadavg()) if hasattr(os, "getloadavg") else None},
+                    "cpus": os.cpu_count(), "load_avg": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+                    # CPU time the hypervisor gave to other guests during the run (Linux's /proc/stat; None elsewhere)
+                    "host_steal": _steal_summary(steal_start, steal_end, st.elapsed())},
         "overruns_definition": ("ticks that ended after the next 60 Hz deadline (paced)" if args.realtime
                                 else "ticks whose poll-to-send latency exceeded one 60 Hz period"),
         "cpu_definition": ("process CPU time over the run / ticks (mean); p50/p99/max of the same over each "
