@@ -157,7 +157,7 @@ def run_bench(args: argparse.Namespace) -> int:
     lat, graph = np.zeros(cap), np.zeros(cap)
     rss_el, rss_mb = np.zeros(cap // 60 + 2), np.zeros(cap // 60 + 2)
     steal_s = np.zeros(cap // 60 + 2)  # the host's steal (Linux), cumulative, sampled with the memory
-    steal_start = host_steal_seconds()
+    steal_start: float | None = None  # read when the ticks start
     state = {"cpu": time.process_time(), "t0": time.perf_counter(), "n": 0, "m": 0, "s": 0}
     every = max(int(args.rate), 1)  # once a second at the tick rate, as the daemon samples its CPU
 
