@@ -206,6 +206,10 @@ def run_bench(args: argparse.Namespace) -> int:
     lat_a, graph_a = lat[:n], graph[:n]
     samples = list(zip(rss_el[: state["m"]], rss_mb[: state["m"]]))
     period_ms = 1000.0 / args.rate
+    window = int(round(5 * args.rate))  # ticks in 5 s
+    window_steal = None  # per window, where the steal samples (one every `every` ticks) tile the windows
+    if steal_start is not None and 5 * every == window and state["s"] >= 5:
+        window_steal = _steal_per_window(steal_s[: state["s"]], steal_start, 5)
     pct = lambda a, q: round(float(np.percentile(a, q)), 3)  # noqa: E731
     rss = {}
     if samples:
@@ -227,10 +231,7 @@ def run_bench(args: argparse.Namespace) -> int:
         "cpu_ms_per_tick": {"mean": round(cpu_total_ms / len(lat_a), 3), **st.cpu.as_dict()},  # sampled once a second
         # how late the pacer woke for the deadlines: what a sensor sample waits beyond its slot
         "wake_late_ms": st.late.as_dict() if args.realtime else None,
-        "windows_5s": _windows(lat_a, graph_a, int(round(5 * args.rate)),
-                               _steal_per_window(steal_s[: state["s"]], steal_start, 5)
-                               if steal_start is not None and state["s"] >= 5 and every == int(round(args.rate))
-                               else None) if args.realtime else None,
+        "windows_5s": _windows(lat_a, graph_a, window, window_steal) if args.realtime else None,
         "cpu_percent_of_one_core": round(100.0 * cpu_total_ms / (1000.0 * st.elapsed()), 1)
         if st.elapsed() > 0 else None,
         "tick_over_graph_p50": round(pct(lat_a, 50) / pct(graph_a, 50), 2) if pct(graph_a, 50) > 0 else None,
