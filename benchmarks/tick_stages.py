@@ -45,6 +45,9 @@ class StageTimes:
     def wrap(self, name: str, f):
         clock, seconds, ticks = time.perf_counter, self.seconds[name], self.ticks[name]
 
+        if getattr(f, "timed_stage", None) == name:  # (a calibration object set twice: timed once)
+            return f
+
         def timed(*a, **k):
             t0 = clock()
             try:
@@ -52,6 +55,7 @@ class StageTimes:
             finally:
                 seconds.append(clock() - t0)
                 ticks.append(self.tick)
+        timed.timed_stage = name
         return timed
 
     def per_tick(self, n: int) -> dict[str, np.ndarray]:
