@@ -197,3 +197,17 @@ def test_vmc_real_mocap_raise_left_hand_round_trip(rx, bundled_data_dir):
     left_u = wm["Hips"] @ np.array([-1.0, 0.0, 0.0])
     assert np.dot(wp["LeftHand"] - wp["Hips"], left_u) > 0.1
     assert wp["LeftHand"][1] > wp["Head"][1]
+
+
+def test_vmc_refused_options_leave_no_socket_open():
+    """A refused calibration state or mode is found before the UDP socket opens (no socket leaks)."""
+    import gc
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ResourceWarning)
+        for kw in ({"calibration_state": "bogus"}, {"calibration_mode": "bogus"}):
+            with pytest.raises(ValueError):
+                VMCOutput("127.0.0.1", 9, **kw)
+        gc.collect()
+    assert not [w for w in caught if issubclass(w.category, ResourceWarning)]

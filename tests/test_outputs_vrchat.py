@@ -124,3 +124,18 @@ def test_vrchat_default_trackers_leave_hip_and_feet_to_steamvr(rx):
 def test_vrchat_bad_tracker_config(bad):
     with pytest.raises(ValueError, match="trackers"):
         VRChatOutput("127.0.0.1", 9, trackers=bad)
+
+
+def test_vrchat_refused_options_leave_no_socket_open():
+    """A refused option is found before the UDP socket opens: nothing left for the garbage collector to
+    warn about (a caller that retries with corrected options must not leak one socket a try)."""
+    import gc
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ResourceWarning)
+        for kw in ({"trackers": "nose"}, {"send_head": "false"}):
+            with pytest.raises(ValueError):
+                VRChatOutput("127.0.0.1", 9, **kw)
+        gc.collect()
+    assert not [w for w in caught if issubclass(w.category, ResourceWarning)]

@@ -90,13 +90,15 @@ class VMCOutput(OSCOutput):
             avatar = load_avatar(avatar)  # AvatarError: one line naming the file
         self.poser = VMCPoser(avatar, bone_positions=bone_positions, upper_chest=upper_chest, root=root,
                               hips_height=hips_height)
-        super().__init__(host, port, name=name or "vmc", rearm_after_s=rearm_after_s)
+        state = _lookup(CALIBRATION_STATES, calibration_state, "calibration_state")
+        mode = _lookup(CALIBRATION_MODES, calibration_mode, "calibration_mode")
+        super().__init__(host, port, name=name or "vmc", rearm_after_s=rearm_after_s)  # (options checked first)
         self.root_mode = root
         self.bone_positions = bone_positions
         self.avatar = avatar
         self.loaded = 1
-        self.calibration_state = _lookup(CALIBRATION_STATES, calibration_state, "calibration_state")
-        self.calibration_mode = _lookup(CALIBRATION_MODES, calibration_mode, "calibration_mode")
+        self.calibration_state = state
+        self.calibration_mode = mode
         self.tracking = 1
         self._t0: float | None = None
         self._bundles: dict[tuple, FloatBundle] = {}  # by /VMC/Ext/OK's arguments (and the bones)

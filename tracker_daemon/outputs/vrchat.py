@@ -100,10 +100,12 @@ class VRChatOutput(OSCOutput):
         name: str | None = None,
         rearm_after_s: float = 10.0,
     ) -> None:
-        super().__init__(host, port, name=name or "vrchat", rearm_after_s=rearm_after_s)
-        self.trackers = parse_trackers(trackers)
+        # the options checked before the socket opens (a refused option must not leave one open)
+        parsed = parse_trackers(trackers)
         if not isinstance(send_head, bool):  # "false" from a quoted YAML value must not mean True
             raise ValueError(f"send_head must be true or false, found {send_head!r}")
+        super().__init__(host, port, name=name or "vrchat", rearm_after_s=rearm_after_s)
+        self.trackers = parsed
         self.send_head = send_head
         self.slots: dict[str, int] = {t: i + 1 for i, t in enumerate(self.trackers)}
         self._pos_idx = np.array([JOINT_INDEX[TRACKER_JOINTS[t][0]] for t in self.trackers], dtype=int)
