@@ -217,3 +217,31 @@ def test_the_stream_keeps_one_hemisphere_from_tick_to_tick():
     q = np.array(frames)
     assert len(q) > 150
     assert (np.einsum("tij,tij->ti", q[1:], q[:-1]) >= 0).all()
+
+
+def test_status_line_fits_the_terminal_it_redraws_on(monkeypatch):
+    """On a terminal the line is cut one column short of its width: a line that wraps makes "\\r" redraw only
+    its last row, and the status scrolls a row every redraw (Windows' console is 120 columns, the full line
+    with six devices 120-123). The devices come before the frame count, so the cut takes the count first."""
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    st = TickStats()
+    st.start()
+    for i in range(100):
+        st.add_tick(1.0, 0.5, now=i / 60)
+    devices = {"hmd": "ok", "lhand": "ok", "rhand": "held", "hip": "ok", "lfoot": "ok", "rfoot": "lost"}
+    drawn = {}
+    for columns in (80, 120, 300):
+        monkeypatch.setenv("COLUMNS", str(columns))
+        term = Terminal()
+        status = StatusLine(stream=term, quiet=False)
+        status.update(st, devices, now=1e9)
+        status.flush()
+        drawn[columns] = term.getvalue()
+        assert drawn[columns].startswith("\r") and len(drawn[columns]) - 1 <= columns - 1
+    assert "rfoot lost" in drawn[120] and "frames" not in drawn[120]  # cut from the end: the count went first
+    assert drawn[300].rstrip().endswith("frames 100") and "rfoot lost" in drawn[300]
+    assert len(drawn[80]) - 1 == 79 and drawn[300].startswith(drawn[80])

@@ -1,12 +1,15 @@
 """The one-line terminal status and the final summary of a run.
 
 :class:`StatusLine` redraws one terminal line a few times a second (``\\r``,
-on a terminal only; elsewhere one line every ``plain_interval_s``), e.g.::
+on a terminal only, cut to its width; elsewhere one line every ``plain_interval_s``), e.g.::
 
-    59.9 Hz  tick p50 1.21 ms p99 2.40 ms  overruns 0  hmd ok  lhand ok  rhand held  hip ok  lfoot ok  rfoot ok
+    59.9 Hz  tick p50 1.21 ms p99 2.40 ms  overruns 0  hmd ok  lhand ok  rhand held  hip ok  lfoot ok  rfoot ok  frames 1200
 """
 from __future__ import annotations
 
+import io
+import os
+import shutil
 import sys
 import threading
 import time
@@ -18,8 +21,20 @@ from tracker_daemon.stats import TickStats
 def format_status(stats: TickStats, devices: dict[str, str]) -> str:
     rate, p50, p99 = stats.recent()
     dev = "  ".join(f"{k} {v}" for k, v in devices.items())
+    # the devices before the frame count: on a narrow terminal the line is cut from the end
     return (f"{rate:5.1f} Hz  tick p50 {p50:5.2f} ms p99 {p99:5.2f} ms  overruns {stats.overruns}  "
-            f"frames {stats.ticks}  {dev}")
+            f"{dev}  frames {stats.ticks}")
+
+
+def _columns(stream: IO[str]) -> int:
+    """The terminal's width (``COLUMNS`` first, as :func:`shutil.get_terminal_size`; 80 when unknown)."""
+    env = os.environ.get("COLUMNS", "")
+    if env.isdigit() and int(env) > 0:
+        return int(env)
+    try:
+        return os.get_terminal_size(stream.fileno()).columns
+    except (AttributeError, ValueError, OSError, io.UnsupportedOperation):
+        return shutil.get_terminal_size((80, 24)).columns
 
 
 def format_summary(s: dict[str, Any]) -> str:
@@ -106,6 +121,9 @@ class StatusLine:
                 return
             try:
                 if self.tty:
+                    # one row less than the terminal is wide: a line that wraps makes "\r" redraw only its
+                    # last row, and the status scrolls (Windows' console: 120 columns; macOS Terminal: 80)
+                    line = line[: max(_columns(self.stream) - 1, 20)]
                     pad = max(0, self._width - len(line))
                     self.stream.write("\r" + line + " " * pad)
                     self._width = len(line)
