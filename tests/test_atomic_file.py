@@ -4,6 +4,7 @@ from __future__ import annotations
 import gzip
 import os
 import stat
+from pathlib import Path
 
 import pytest
 
@@ -40,3 +41,16 @@ def test_check_output_path(tmp_path):
     msg = check_output_path(tmp_path / "afile" / "s.json", "--bvh-out")
     assert msg == f"--bvh-out {tmp_path / 'afile' / 's.json'}: {tmp_path / 'afile'} is a file, not a folder"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["adir", "afile"]  # the check creates nothing
+
+
+def test_the_windows_probe_makes_a_file_and_leaves_none(tmp_path):
+    """Windows' ``os.access`` says every folder is writable; there :func:`can_create_in` makes a temporary file
+    and removes it. The probe itself, here: yes in a writable folder (nothing left behind), no where the
+    kernel refuses any new file (``/proc``, even to root; Linux only)."""
+    import sys
+
+    from tracker_daemon.files.atomic import _probe
+
+    assert _probe(tmp_path) is True and list(tmp_path.iterdir()) == []
+    if sys.platform.startswith("linux"):
+        assert _probe(Path("/proc")) is False

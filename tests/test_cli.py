@@ -166,3 +166,76 @@ def test_a_blocked_console_does_not_stall_the_tick():
         release.set()
     status.flush()
     assert "Hz" in console.getvalue()
+
+
+def test_a_closing_console_stops_the_loop_and_waits_for_the_files():
+    """Windows ends a process as soon as its console control handler returns from CTRL_CLOSE_EVENT (the
+    window closed), LOGOFF or SHUTDOWN. SignalStop's handler stops the loop and returns only once the ``with``
+    block (where the commands write their files) has finished; Ctrl+C and Ctrl+Break go to the signals.
+    The handler's logic, called as Windows would call it, from a thread of its own."""
+    import threading
+    import time
+
+    from tracker_daemon.app.session import SignalStop
+
+    stopped = threading.Event()
+    sig = SignalStop(stopped.set)
+    assert sig.console_event(0) is False and sig.console_event(1) is False  # CTRL_C, CTRL_BREAK
+    assert not stopped.is_set() and sig.received is None
+    order: list[str] = []
+    answered: list[bool] = []
+    with sig:
+        windows = threading.Thread(target=lambda: answered.append(sig.console_event(2)))
+        windows.start()
+        assert stopped.wait(5)  # the loop is told to stop at once
+        time.sleep(0.2)  # the command finishes its work: the statistics, the BVH, a recording
+        assert windows.is_alive()  # Windows is held meanwhile
+        order.append("files written")
+    windows.join(5)
+    assert answered == [True] and order == ["files written"] and sig.received == "CTRL_CLOSE_EVENT"
+
+
+def test_record_stops_on_its_event_and_keeps_the_log(tmp_path):
+    """``record`` in real time (the daemon's pacer) until its stop event: the log is committed whole."""
+    import threading
+
+    from tracker_daemon.app.record import record
+    from tracker_daemon.backends.poselog import read_poselog
+    from tracker_daemon.backends.replay import ReplayBackend
+
+    b = ReplayBackend(WALK, realtime=True, loop=True)
+    b.open()
+    stop = threading.Event()
+    threading.Timer(0.5, stop.set).start()
+    s = record(b, tmp_path / "r.jsonl.gz", rate_hz=60.0, stop=stop, source="test")
+    b.close()
+    log = read_poselog(tmp_path / "r.jsonl.gz")
+    assert 15 <= s["frames"] == len(log.frames) <= 60 and 0.4 <= s["seconds"] < 5
+    ts = [f.t for f in log.frames]
+    assert all(b > a for a, b in zip(ts, ts[1:]))  # the replay's frames in order, one a deadline
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="SIGTERM to a child is POSIX-only (the daemon handles it)")
+def test_record_keeps_the_recording_on_sigterm(tmp_path):
+    """``record`` stopped by a signal, not only by Ctrl-C's KeyboardInterrupt: the log is moved into place."""
+    import time
+
+    out = tmp_path / "session.jsonl.gz"
+    code = ("import sys; from tracker_daemon.app import record as r; from tracker_daemon.backends.replay import "
+            "ReplayBackend as R; from tracker_daemon.app.session import SignalStop; import threading; "
+            f"b = R({str(WALK)!r}, realtime=True, loop=True); b.open(); e = threading.Event(); "
+            "print('ready', flush=True)\n"
+            "with SignalStop(e.set) as s:\n"
+            f"    x = r.record(b, {str(out)!r}, stop=e)\n"
+            "print(s.received, x['frames'], flush=True)")
+    p = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    assert p.stdout.readline().strip() == "ready"
+    time.sleep(1.0)
+    p.send_signal(signal.SIGTERM)
+    out_text, err = p.communicate(timeout=60)
+    assert p.returncode == 0, err
+    received, frames = out_text.split()
+    from tracker_daemon.backends.poselog import read_poselog
+
+    assert received == "SIGTERM" and int(frames) == len(read_poselog(out).frames) >= 20

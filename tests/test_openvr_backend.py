@@ -146,3 +146,22 @@ def test_record_from_fake_steamvr(tmp_path):
     assert s["frames"] == 5 and len(log.frames) == 5 and log.header["source"] == "openvr"
     assert log.frames[0].events[0].button == "Trigger"
     assert {d.serial for d in log.frames[-1].devices} == {"LHR-HMD00001", "LHR-CTRL000L", "LHR-CTRL000R", "LHR-TRK00001"}
+
+
+def test_the_backends_stamp_frames_on_the_performance_counter():
+    """Not ``time.monotonic``: on Windows before Python 3.13 it ticks every 15.6 ms, so a 60 Hz stream's
+    frames would be stamped 15.6 and 31.3 ms apart (speeds and predictions off by up to half, a replay
+    repeating and skipping frames). ``time.perf_counter`` is the pacer's clock too."""
+    import time
+
+    from tracker_daemon.backends.replay import ReplayBackend
+    from tracker_daemon.outputs.vmc import VMCOutput
+    from tracker_daemon.pacer import Pacer
+
+    vr = fo.FakeOpenVR()
+    assert OpenVRBackend(openvr_module=vr).clock is time.perf_counter
+    assert ReplayBackend([]).clock is time.perf_counter
+    assert Pacer(60.0).clock is time.perf_counter
+    out = VMCOutput("127.0.0.1", 9)
+    assert out.sender._clock is time.perf_counter  # (the send errors' re-arm timer)
+    out.close()

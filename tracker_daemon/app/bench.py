@@ -183,7 +183,8 @@ def run_bench(args: argparse.Namespace) -> int:
     status = StatusLine(quiet=args.quiet)
     daemon = Daemon(backend, calibration, engine, outputs, rate_hz=args.rate, paced=bool(args.realtime), reach=cfg.reach,
                     status=status, on_tick=on_tick)
-    # one pass over the log by default (fast mode ends with the log)
+    # one pass over the log by default (fast mode ends with the log); the results written inside the
+    # block (a closing console waits for them)
     with SignalStop(daemon.stop):
         try:
             state["t0"] = time.perf_counter()
@@ -197,70 +198,70 @@ def run_bench(args: argparse.Namespace) -> int:
             daemon.close()
             for s in sinks:
                 s.close()
-    cpu_total_ms = (time.process_time() - state["cpu"]) * 1000.0
-    steal_end = host_steal_seconds()
-    st = daemon.stats
-    n = min(state["n"], cap)
-    if not n:
-        raise UserError("no ticks ran")
-    lat_a, graph_a = lat[:n], graph[:n]
-    samples = list(zip(rss_el[: state["m"]], rss_mb[: state["m"]]))
-    period_ms = 1000.0 / args.rate
-    window = int(round(5 * args.rate))  # ticks in 5 s
-    window_steal = None  # per window, where the steal samples (one every `every` ticks) tile the windows
-    if steal_start is not None and 5 * every == window and state["s"] >= 5:
-        window_steal = _steal_per_window(steal_s[: state["s"]], steal_start, 5)
-    pct = lambda a, q: round(float(np.percentile(a, q)), 3)  # noqa: E731
-    rss = {}
-    if samples:
-        el = np.array([s[0] for s in samples])
-        mb = np.array([s[1] for s in samples])
-        warm_s = warm if warm is not None else 0.1 * el[-1]
-        after = mb[el >= warm_s] if np.any(el >= warm_s) else mb
-        rss = {"after_warmup_mb": round(float(after[0]), 2), "end_mb": round(float(mb[-1]), 2),
-               "max_mb": round(float(mb.max()), 2), "growth_after_warmup_mb": round(float(mb[-1] - after[0]), 2),
-               "warmup_s": round(float(warm_s), 1), "samples": len(mb)}
-    result = {
-        "tick_ms": {"p50": pct(lat_a, 50), "p99": pct(lat_a, 99), "max": round(float(lat_a.max()), 3),
-                    "mean": round(float(lat_a.mean()), 3)},
-        "ticks": int(len(lat_a)),
-        "overruns": int(st.overruns if args.realtime else int(np.sum(lat_a > period_ms))),
-        "overrun_rate": None,
-        "missed_deadlines": int(st.missed_deadlines),
-        "graph_ms": {"p50": pct(graph_a, 50), "p99": pct(graph_a, 99), "max": round(float(graph_a.max()), 3)},
-        "cpu_ms_per_tick": {"mean": round(cpu_total_ms / len(lat_a), 3), **st.cpu.as_dict()},  # sampled once a second
-        # how late the pacer woke for the deadlines: what a sensor sample waits beyond its slot
-        "wake_late_ms": st.late.as_dict() if args.realtime else None,
-        "windows_5s": _windows(lat_a, graph_a, window, window_steal) if args.realtime else None,
-        "cpu_percent_of_one_core": round(100.0 * cpu_total_ms / (1000.0 * st.elapsed()), 1)
-        if st.elapsed() > 0 else None,
-        "tick_over_graph_p50": round(pct(lat_a, 50) / pct(graph_a, 50), 2) if pct(graph_a, 50) > 0 else None,
-        "cpu_over_graph_p50": round(cpu_total_ms / len(lat_a) / pct(graph_a, 50), 2) if pct(graph_a, 50) > 0 else None,
-        "rss": rss or None,
-        "mode": "realtime" if args.realtime else "fast",
-        "rate_hz": args.rate,
-        "achieved_rate_hz": round(len(lat_a) / st.elapsed(), 2) if st.elapsed() > 0 else None,
-        "duration_s": round(st.elapsed(), 2),
-        "engine": args.engine,
-        "threads": args.threads,
-        "log": str(log_path),
-        "loops": getattr(backend, "loops", 0),
-        "machine": {"cpu": _cpu_model(), "platform": platform.platform(), "python": platform.python_version(),
-                    "cpus": os.cpu_count(), "load_avg": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-                    # CPU time the hypervisor gave to other guests during the run (Linux's /proc/stat; None elsewhere)
-                    "host_steal": _steal_summary(steal_start, steal_end, st.elapsed())},
-        "overruns_definition": ("ticks that ended after the next 60 Hz deadline (paced)" if args.realtime
-                                else "ticks whose poll-to-send latency exceeded one 60 Hz period"),
-        "cpu_definition": ("process CPU time over the run / ticks (mean); p50/p99/max of the same over each "
-                           "second of ticks" + ("; the pacer's waiting included" if args.realtime else "")),
-    }
-    result["overrun_rate"] = round(result["overruns"] / result["ticks"], 6)
-    write_json_atomic(args.json, result)
-    if not args.quiet:
-        t = result["tick_ms"]
-        print(f"{result['ticks']} ticks ({result['mode']}, engine {args.engine}): tick p50 {t['p50']} ms, "
-              f"p99 {t['p99']} ms, max {t['max']} ms; graph p50 {result['graph_ms']['p50']} ms; "
-              f"overruns {result['overruns']}; CPU {result['cpu_ms_per_tick']['mean']} ms/tick"
-              + (f"; RSS {rss['end_mb']} MB (growth after warm-up {rss['growth_after_warmup_mb']} MB)" if rss else ""))
-        print(f"wrote {args.json}")
-    return 0
+        cpu_total_ms = (time.process_time() - state["cpu"]) * 1000.0
+        steal_end = host_steal_seconds()
+        st = daemon.stats
+        n = min(state["n"], cap)
+        if not n:
+            raise UserError("no ticks ran")
+        lat_a, graph_a = lat[:n], graph[:n]
+        samples = list(zip(rss_el[: state["m"]], rss_mb[: state["m"]]))
+        period_ms = 1000.0 / args.rate
+        window = int(round(5 * args.rate))  # ticks in 5 s
+        window_steal = None  # per window, where the steal samples (one every `every` ticks) tile the windows
+        if steal_start is not None and 5 * every == window and state["s"] >= 5:
+            window_steal = _steal_per_window(steal_s[: state["s"]], steal_start, 5)
+        pct = lambda a, q: round(float(np.percentile(a, q)), 3)  # noqa: E731
+        rss = {}
+        if samples:
+            el = np.array([s[0] for s in samples])
+            mb = np.array([s[1] for s in samples])
+            warm_s = warm if warm is not None else 0.1 * el[-1]
+            after = mb[el >= warm_s] if np.any(el >= warm_s) else mb
+            rss = {"after_warmup_mb": round(float(after[0]), 2), "end_mb": round(float(mb[-1]), 2),
+                   "max_mb": round(float(mb.max()), 2), "growth_after_warmup_mb": round(float(mb[-1] - after[0]), 2),
+                   "warmup_s": round(float(warm_s), 1), "samples": len(mb)}
+        result = {
+            "tick_ms": {"p50": pct(lat_a, 50), "p99": pct(lat_a, 99), "max": round(float(lat_a.max()), 3),
+                        "mean": round(float(lat_a.mean()), 3)},
+            "ticks": int(len(lat_a)),
+            "overruns": int(st.overruns if args.realtime else int(np.sum(lat_a > period_ms))),
+            "overrun_rate": None,
+            "missed_deadlines": int(st.missed_deadlines),
+            "graph_ms": {"p50": pct(graph_a, 50), "p99": pct(graph_a, 99), "max": round(float(graph_a.max()), 3)},
+            "cpu_ms_per_tick": {"mean": round(cpu_total_ms / len(lat_a), 3), **st.cpu.as_dict()},  # sampled once a second
+            # how late the pacer woke for the deadlines: what a sensor sample waits beyond its slot
+            "wake_late_ms": st.late.as_dict() if args.realtime else None,
+            "windows_5s": _windows(lat_a, graph_a, window, window_steal) if args.realtime else None,
+            "cpu_percent_of_one_core": round(100.0 * cpu_total_ms / (1000.0 * st.elapsed()), 1)
+            if st.elapsed() > 0 else None,
+            "tick_over_graph_p50": round(pct(lat_a, 50) / pct(graph_a, 50), 2) if pct(graph_a, 50) > 0 else None,
+            "cpu_over_graph_p50": round(cpu_total_ms / len(lat_a) / pct(graph_a, 50), 2) if pct(graph_a, 50) > 0 else None,
+            "rss": rss or None,
+            "mode": "realtime" if args.realtime else "fast",
+            "rate_hz": args.rate,
+            "achieved_rate_hz": round(len(lat_a) / st.elapsed(), 2) if st.elapsed() > 0 else None,
+            "duration_s": round(st.elapsed(), 2),
+            "engine": args.engine,
+            "threads": args.threads,
+            "log": str(log_path),
+            "loops": getattr(backend, "loops", 0),
+            "machine": {"cpu": _cpu_model(), "platform": platform.platform(), "python": platform.python_version(),
+                        "cpus": os.cpu_count(), "load_avg": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+                        # CPU time the hypervisor gave to other guests during the run (Linux's /proc/stat; None elsewhere)
+                        "host_steal": _steal_summary(steal_start, steal_end, st.elapsed())},
+            "overruns_definition": ("ticks that ended after the next 60 Hz deadline (paced)" if args.realtime
+                                    else "ticks whose poll-to-send latency exceeded one 60 Hz period"),
+            "cpu_definition": ("process CPU time over the run / ticks (mean); p50/p99/max of the same over each "
+                               "second of ticks" + ("; the pacer's waiting included" if args.realtime else "")),
+        }
+        result["overrun_rate"] = round(result["overruns"] / result["ticks"], 6)
+        write_json_atomic(args.json, result)
+        if not args.quiet:
+            t = result["tick_ms"]
+            print(f"{result['ticks']} ticks ({result['mode']}, engine {args.engine}): tick p50 {t['p50']} ms, "
+                  f"p99 {t['p99']} ms, max {t['max']} ms; graph p50 {result['graph_ms']['p50']} ms; "
+                  f"overruns {result['overruns']}; CPU {result['cpu_ms_per_tick']['mean']} ms/tick"
+                  + (f"; RSS {rss['end_mb']} MB (growth after warm-up {rss['growth_after_warmup_mb']} MB)" if rss else ""))
+            print(f"wrote {args.json}")
+        return 0

@@ -22,6 +22,7 @@ from tracker_daemon.backends.base import DeviceBackend
 from tracker_daemon.backends.factory import make_backend
 from tracker_daemon.backends.openvr_backend import SteamVRUnavailable
 from tracker_daemon.files.atomic import check_output_path
+from tracker_daemon.pacer import WindowsTimer
 
 log = logging.getLogger(__name__)
 
@@ -123,7 +124,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
     )
     backend = _open_backend(args.log)
     try:
-        res = CalibrationSession(backend, cfg, report=say).run()
+        with WindowsTimer():  # its polls every 1/90 s: Windows' default 15.6 ms timer would take 2-3 times that
+            res = CalibrationSession(backend, cfg, report=say).run()
     except CalibrationError as e:
         raise CalibrationError(f"{e}; {out} was not changed") from None
     except KeyboardInterrupt:

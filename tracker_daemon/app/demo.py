@@ -110,16 +110,16 @@ def run_demo(args: argparse.Namespace) -> int:
                                     on_tick=score.on_tick if score is not None else None, engine=engine)
     say(f"streaming {log_path.name} ({'real time' if cfg.realtime else 'fast'}, engine {cfg.engine}) to "
         + destinations(cfg) + ". Ctrl+C stops.", cfg.quiet)
-    with SignalStop(daemon.stop) as sig:
+    with SignalStop(daemon.stop) as sig:  # (the files written inside: a closing console waits for them)
         try:
             daemon.run(duration_s=cfg.duration_s)
         finally:
             daemon.close()
-    extra: dict[str, Any] = {"engine": cfg.engine, "log": str(log_path), "stopped_by": sig.received or "end"}
-    if score is not None and score.n:
-        extra["mean_joint_error_cm"] = round(100 * score.mean_m, 2)
-        extra["scored_frames"] = score.n
-    finish(daemon, cfg, recorder, extra)
+        extra: dict[str, Any] = {"engine": cfg.engine, "log": str(log_path), "stopped_by": sig.received or "end"}
+        if score is not None and score.n:
+            extra["mean_joint_error_cm"] = round(100 * score.mean_m, 2)
+            extra["scored_frames"] = score.n
+        finish(daemon, cfg, recorder, extra)
     if score is not None and score.n:
         say(f"mean joint error vs ground truth: {100 * score.mean_m:.2f} cm over {score.n} frames of motion")
     return 0

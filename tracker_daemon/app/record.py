@@ -10,17 +10,18 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import time
+import threading
 from pathlib import Path
 from typing import Any
 
 from tracker_daemon.app.errors import UserError
-from tracker_daemon.app.session import open_backend
+from tracker_daemon.app.session import SignalStop, open_backend
 from tracker_daemon.backends.base import DeviceBackend
 from tracker_daemon.backends.factory import make_backend
 from tracker_daemon.backends.openvr_backend import DEFAULT_CLASSES
 from tracker_daemon.backends.poselog import PoseLogWriter, make_header
 from tracker_daemon.files.atomic import check_output_path
+from tracker_daemon.pacer import Pacer, WindowsTimer
 from tracker_daemon.tracking.sensors import DeviceClass
 
 log = logging.getLogger(__name__)
@@ -35,18 +36,21 @@ def record(
     decimals: int | None = 6,
     source: str = "openvr",
     max_frames: int | None = None,
+    stop: threading.Event | None = None,
 ) -> dict[str, Any]:
     """Poll an opened ``backend`` and write its frames to ``out`` until it ends, ``duration_s``
-    passes, ``max_frames`` are written or Ctrl-C. Returns a summary dict."""
-    period = 1.0 / rate_hz
+    passes, ``max_frames`` are written, ``stop`` is set or Ctrl-C. Returns a summary dict.
+    Real time: the daemon's own pacer (absolute deadlines, Windows' 1 ms timer)."""
     header = make_header(source=source, rate_hz=rate_hz)
-    frames = events = overruns = 0
+    frames = events = 0
     serials: set[str] = set()
-    start = time.monotonic()
-    deadline = start
-    with PoseLogWriter(out, header=header, decimals=decimals) as w:
+    pacer = Pacer(rate_hz)
+    with WindowsTimer(), PoseLogWriter(out, header=header, decimals=decimals) as w:
+        pacer.start()
         try:
-            while True:
+            while stop is None or not stop.is_set():
+                if realtime:
+                    pacer.wait()
                 f = backend.poll()
                 if f is None:
                     break
@@ -56,21 +60,14 @@ def record(
                 serials.update(d.serial for d in f.devices)
                 if max_frames is not None and frames >= max_frames:
                     break
-                if duration_s is not None and time.monotonic() - start >= duration_s:
+                if duration_s is not None and pacer.clock() - pacer.t0 >= duration_s:
                     break
                 if realtime:
-                    deadline += period
-                    delay = deadline - time.monotonic()
-                    if delay > 0:
-                        time.sleep(delay)
-                    else:
-                        overruns += 1
-                        if delay < -period:  # far behind: skip ticks, keep the grid
-                            deadline += period * int(-delay / period)
+                    pacer.finish()  # far behind: the missed deadlines are skipped, the grid kept
         except KeyboardInterrupt:
             pass
-    return {"frames": frames, "events": events, "devices": sorted(serials), "overruns": overruns,
-            "seconds": time.monotonic() - start, "out": str(out)}
+    return {"frames": frames, "events": events, "devices": sorted(serials), "overruns": pacer.overruns,
+            "seconds": pacer.clock() - pacer.t0, "out": str(out)}
 
 
 def add_record_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -108,13 +105,16 @@ def run_record(args: argparse.Namespace) -> int:
     open_backend(backend)  # SteamVR not running, or a log that cannot be read: one line
     if realtime:
         print(f"recording to {args.out} at {args.rate:g} Hz; Ctrl-C to stop", flush=True)
-    try:
-        summary = record(backend, args.out, rate_hz=args.rate, duration_s=args.duration, realtime=realtime,
-                         decimals=args.decimals, source=source)
-    except OSError as e:  # a PoseLogError (a ValueError) names its file and line itself
-        raise UserError(f"cannot write {args.out} ({e.strerror or e})") from None
-    finally:
-        backend.close()
+    stop = threading.Event()
+    # Ctrl-C, Ctrl+Break, SIGTERM, and on Windows the console window closing: the log is finished and kept
+    with SignalStop(stop.set):
+        try:
+            summary = record(backend, args.out, rate_hz=args.rate, duration_s=args.duration, realtime=realtime,
+                             decimals=args.decimals, source=source, stop=stop)
+        except OSError as e:  # a PoseLogError (a ValueError) names its file and line itself
+            raise UserError(f"cannot write {args.out} ({e.strerror or e})") from None
+        finally:
+            backend.close()
     print(f"wrote {summary['out']}: {summary['frames']} frames, {summary['seconds']:.1f} s, "
           f"{len(summary['devices'])} devices, {summary['events']} button events, {summary['overruns']} overruns")
     return 0

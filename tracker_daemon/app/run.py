@@ -46,15 +46,15 @@ def run_run(args: argparse.Namespace) -> int:
     say(f"sparseposer-daemon: {src}, engine {cfg.engine}, calibration {cfg.calibration}; streaming to "
         + destinations(cfg) + ". Ctrl+C stops.", cfg.quiet)
     error: Exception | None = None
-    with SignalStop(daemon.stop) as sig:
+    with SignalStop(daemon.stop) as sig:  # (the files written inside: a closing console waits for them)
         try:
             daemon.run(duration_s=cfg.duration_s)
         except (ValueError, OSError) as e:  # e.g. a corrupt log mid-run: keep the statistics and the BVH
             error = e
         finally:
             daemon.close()
-    extra = {"engine": cfg.engine, "stopped_by": sig.received or ("error" if error else "end")}
-    finish(daemon, cfg, recorder, extra)
+        extra = {"engine": cfg.engine, "stopped_by": sig.received or ("error" if error else "end")}
+        finish(daemon, cfg, recorder, extra)
     if error is not None:
         raise error
     return 0

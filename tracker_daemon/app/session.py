@@ -36,6 +36,7 @@ from tracker_daemon.kinematics.skeleton import SPARSE_JOINTS
 from tracker_daemon.outputs import Output, make_output
 from tracker_daemon.outputs.avatar import load_avatar
 from tracker_daemon.outputs.bvh_recorder import BVHRecorder
+from tracker_daemon.pacer import WindowsTimer
 from tracker_daemon.paths import EXAMPLES_DIR
 from tracker_daemon.stats import write_json_atomic
 from tracker_daemon.tracking.gate import GateLimits
@@ -143,7 +144,8 @@ def calibrate_from_stream(backend: DeviceBackend, height: float | None = None,
                                                         poll_interval_s=0.004 if realtime else 0.0),
                                  report=report or (lambda s: log.info("calibration: %s", s)))
     try:
-        result = session.run()
+        with WindowsTimer():  # its short sleeps between polls: 1 ms, not Windows' 15.6 ms
+            result = session.run()
     except CalibrationError as e:
         raise UserError(f"calibration failed: {e}") from None
     for w in result.warnings:
@@ -211,13 +213,26 @@ def destinations(cfg: DaemonConfig) -> str:
     return ", ".join(o.describe() for o in cfg.outputs) or "nothing"
 
 
+# Windows' console control events after whose handler the process is ended (the console window closed, the
+# user logging off, the machine shutting down): Windows waits about 5 s for the handler, then kills the process.
+CONSOLE_ENDING_EVENTS = {2: "CTRL_CLOSE_EVENT", 5: "CTRL_LOGOFF_EVENT", 6: "CTRL_SHUTDOWN_EVENT"}
+CONSOLE_GRACE_S = 4.5
+
+
 class SignalStop:
-    """SIGINT / SIGTERM (and Ctrl+Break on Windows) -> a clean stop of the loop; restored on exit."""
+    """SIGINT / SIGTERM (and Ctrl+Break on Windows) -> a clean stop of the loop; restored on exit.
+
+    On Windows the console window closing (or a logoff, a shutdown) stops the loop too, and holds the process
+    until the ``with`` block has finished (at most ``CONSOLE_GRACE_S``): the statistics, the BVH and a
+    recording are written before Windows ends it. (Python's own SIGBREAK handler only sets a flag, and the
+    process is gone before the flag is read.) So a command writes its files inside the block."""
 
     def __init__(self, stop: Callable[[], None]) -> None:
         self.stop = stop
         self.received: str | None = None
         self._old: dict[int, Any] = {}
+        self._finished = threading.Event()
+        self._console: tuple[Any, Any] | None = None  # (kernel32, the registered routine) on Windows
 
     def _handler(self, signum: int, _frame: Any) -> None:
         if self.received is not None:  # a second Ctrl+C: stop now
@@ -225,7 +240,21 @@ class SignalStop:
         self.received = signal.Signals(signum).name
         self.stop()
 
+    def console_event(self, event: int) -> bool:
+        """Windows' console control handler (called on a thread of its own): True for the events that end
+        the process, after stopping the loop and waiting for the block to finish; False for the others
+        (Ctrl+C, Ctrl+Break), which go on to the signal handlers."""
+        name = CONSOLE_ENDING_EVENTS.get(int(event))
+        if name is None:
+            return False
+        if self.received is None:
+            self.received = name
+        self.stop()
+        self._finished.wait(CONSOLE_GRACE_S)
+        return True
+
     def __enter__(self) -> "SignalStop":
+        self._finished.clear()
         if threading.current_thread() is not threading.main_thread():
             return self
         sigs = [signal.SIGINT, signal.SIGTERM]
@@ -236,14 +265,37 @@ class SignalStop:
                 self._old[s] = signal.signal(s, self._handler)
             except (ValueError, OSError):
                 pass
+        if os.name == "nt":
+            self._watch_console()
         return self
 
+    def _watch_console(self) -> None:
+        try:
+            import ctypes
+
+            kernel32 = ctypes.WinDLL("kernel32")  # type: ignore[attr-defined]
+            routine = ctypes.WINFUNCTYPE(ctypes.c_int, ctypes.c_uint)(  # type: ignore[attr-defined]
+                lambda event: int(self.console_event(event)))
+            if kernel32.SetConsoleCtrlHandler(routine, True):
+                self._console = (kernel32, routine)  # (the routine must outlive its registration)
+        except (OSError, AttributeError) as e:
+            log.debug("no console control handler: %s", e)
+
     def __exit__(self, *exc: Any) -> None:
+        self._finished.set()  # a console handler waiting for the block lets Windows end the process now
+        if self._console is not None:
+            kernel32, routine = self._console
+            try:
+                kernel32.SetConsoleCtrlHandler(routine, False)
+            except (OSError, AttributeError):
+                pass
+            self._console = None
         for s, h in self._old.items():
             try:
                 signal.signal(s, h)
             except (ValueError, OSError):
                 pass
+        self._old.clear()
 
 
 def finish(daemon: Daemon, cfg: DaemonConfig, recorder: BVHRecorder | None, extra: dict | None = None,

@@ -3,6 +3,10 @@
 A backend is polled once per daemon tick and answers with a :class:`FrameSample`:
 what OpenVR would report at that instant for every tracked device, plus the
 button events since the last poll.
+
+Backends stamp frames with ``time.perf_counter``, not ``time.monotonic``: on Windows before Python 3.13
+``time.monotonic`` ticks every 15.6 ms, so a 60 Hz stream's frame times would come in 15.6 and 31.3 ms
+steps (the tracking state's speeds and predictions off by up to half, a replay repeating and skipping frames).
 """
 from __future__ import annotations
 

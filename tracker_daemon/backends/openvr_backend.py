@@ -126,7 +126,7 @@ class OpenVRBackend:
         classes: tuple[str, ...] = DEFAULT_CLASSES,
         retry_initial_s: float = 1.0,
         retry_max_s: float = 30.0,
-        clock: Callable[[], float] = time.monotonic,
+        clock: Callable[[], float] = time.perf_counter,  # (not monotonic: backends/base.py says why)
         max_events_per_poll: int = 64,
     ):
         self._ovr = openvr_module

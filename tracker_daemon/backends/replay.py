@@ -1,8 +1,8 @@
 """The mock OpenVR: a device backend fed by a pose log.
 
 Real-time mode follows the log's own clock: ``poll()`` answers the latest
-frame whose timestamp has come (``log_t0 + speed * elapsed``, elapsed on a
-monotonic clock since :meth:`open`), carrying every button event of the frames
+frame whose timestamp has come (``log_t0 + speed * elapsed``, elapsed on
+``time.perf_counter`` since :meth:`open`), carrying every button event of the frames
 it stepped over, so that a trigger press is never lost. Fast mode answers the
 next frame on every poll. With ``loop`` the log starts over with its timestamps
 shifted so that time keeps increasing; without it, ``poll()`` answers None
@@ -39,7 +39,7 @@ class ReplayBackend:
         loop: bool = False,
         speed: float = 1.0,
         on_error: str = "skip",
-        clock: Callable[[], float] = time.monotonic,
+        clock: Callable[[], float] = time.perf_counter,  # (not monotonic: backends/base.py says why)
         max_gap_s: float = 1.0,
     ):
         if speed <= 0:

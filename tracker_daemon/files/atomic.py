@@ -118,8 +118,9 @@ def write_atomic(path: str | Path, data: bytes | str, gzip_level: int | None = N
 def check_output_path(path: str | Path, what: str) -> str | None:
     """Why ``path`` cannot be written as a file (one line naming ``what``, e.g. the flag), or None.
 
-    Creates no file; a missing parent folder is fine when it can be created (``write_atomic``
-    creates it), so the check walks up to the first folder that exists."""
+    Leaves no file behind (on Windows it makes one and removes it: :func:`can_create_in`); a missing parent
+    folder is fine when it can be created (``write_atomic`` creates it), so the check walks up to the first
+    folder that exists."""
     p = Path(path)
     if p.is_dir():
         return f"{what} {p}: is a folder, not a file"
@@ -132,6 +133,23 @@ def check_output_path(path: str | Path, what: str) -> str | None:
         parent = parent.parent
     if parent.exists() and not parent.is_dir():
         return f"{what} {p}: {parent} is a file, not a folder"
-    if parent.exists() and not os.access(parent, os.W_OK):
+    if parent.exists() and not can_create_in(parent):
         return f"{what} {p}: cannot write in {parent} (permission denied)"
     return None
+
+
+def can_create_in(folder: Path) -> bool:
+    """Whether a file can be created in ``folder``. On Windows ``os.access`` answers True for every folder
+    (it reads only the read-only attribute), so a file is made there and removed at once; elsewhere the
+    permission bits (``os.access``) answer."""
+    if os.name != "nt":
+        return os.access(folder, os.W_OK)
+    return _probe(folder)
+
+
+def _probe(folder: Path) -> bool:
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            return True
+    except OSError:
+        return False

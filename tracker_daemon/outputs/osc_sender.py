@@ -195,7 +195,7 @@ class OSCSender:
         name: str = "osc",
         stats: OutputStats | None = None,
         rearm_after_s: float = 10.0,
-        clock: Callable[[], float] = time.monotonic,
+        clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         if not isinstance(port, int) or not 0 < port < 65536:
             raise ValueError(f"{name}: OSC port must be an integer in 1..65535, got {port!r}")

@@ -160,7 +160,7 @@ class TrackingState:
         return f"{SENSORS[k].display_name}{s} ({SENSORS[k].joint})"
 
     def _warn_once(self, k: int, msg: str) -> None:
-        now = time.monotonic()
+        now = time.perf_counter()
         if now - self._last_warn[k] >= self.warn_interval_s:
             extra = f" ({self._suppressed[k]} more short losses since the last message)" if self._suppressed[k] else ""
             log.warning("%s%s", msg, extra)
