@@ -46,6 +46,7 @@ from tracker_daemon.files.atomic import write_atomic
 from tracker_daemon.files.yaml_loader import (
     AliasError,
     DuplicateKeyError,
+    TagError,
     error_line,
     load_yaml,
 )
@@ -173,7 +174,7 @@ def load_calibration(path: str | Path) -> Calibration:
         doc = load_yaml(text, allow_aliases=False)  # we never write aliases: one is a hand edit or a bomb
     except yaml.YAMLError as e:
         where = error_line(e)
-        what = e.problem if isinstance(e, (DuplicateKeyError, AliasError)) else "not valid YAML"
+        what = e.problem if isinstance(e, (DuplicateKeyError, AliasError, TagError)) else "not valid YAML"
         raise CalibrationFileError(path, where, what) from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise CalibrationFileError(path, "format", f"not a calibration file (expected format: {FORMAT})")

@@ -200,3 +200,79 @@ def test_more_threads_than_cores_are_capped_with_a_warning(caplog):
 
 def test_an_empty_host_is_refused_on_the_command_line_as_in_a_config_file():
     _one_line_error(_cli("demo", "--fast", "--quiet", "--vmc-host", ""), "not a valid host name")
+
+
+# --------------------------------------------------------------------------- found by the 25 Dec review
+
+
+WALK_LOG = REPO / "examples" / "walk.jsonl.gz"
+
+
+def test_an_empty_path_is_refused_not_read_as_the_default(tmp_path, monkeypatch):
+    """``calibrate --out "$CAL"`` with the variable unset must not overwrite the user's calibration (the
+    default path); an empty --log must not mean live SteamVR, an empty --model the bundled one."""
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path))
+    monkeypatch.setenv("APPDATA", str(tmp_path))
+    from calibration.file import default_calibration_path
+
+    mine = default_calibration_path()
+    mine.parent.mkdir(parents=True)
+    mine.write_text("the user's calibration\n")
+    for args, flag in ((["calibrate", "--log", str(WALK_LOG), "--out", ""], "--out"),
+                       (["run", "--log", " ", "--duration", "1"], "--log"),
+                       (["demo", "--fast", "--model", ""], "--model"),
+                       (["demo", "--fast", "--stats-json", ""], "--stats-json"),
+                       (["record", "--log", str(WALK_LOG), "--out", ""], "--out")):
+        _one_line_error(_cli(*args), f"{flag} was given an empty path")
+    assert mine.read_text() == "the user's calibration\n"
+
+
+def test_a_value_that_does_not_fit_its_yaml_tag_is_one_line_with_its_line(tmp_path):
+    """PyYAML's constructors fail with a bare KeyError (``!!bool maybe``) or AttributeError (``!!timestamp``)."""
+    for value, words in (("!!bool maybe", "line 3: 'maybe' is not a valid !!bool"),
+                         ("!!timestamp soon", "line 3: 'soon' is not a valid !!timestamp"),
+                         ("!!float abc", "line 3: 'abc' is not a valid !!float")):
+        f = tmp_path / "c.yaml"
+        f.write_text(f"engine: ik\nquiet: true\nrate_hz: {value}\n")
+        with pytest.raises(ValueError) as e:
+            from tracker_daemon.app.config import load_config
+
+            load_config(f)
+        assert str(e.value) == f"{f}: {words}"
+    cal = tmp_path / "cal.yaml"
+    b = ReplayBackend(WALK_LOG, realtime=False)
+    b.open()
+    c, _ = calibrate_from_stream(b)
+    b.close()
+    from calibration.file import write_calibration
+
+    write_calibration(c, cal)
+    text = cal.read_text().splitlines()
+    k = next(i for i, line in enumerate(text) if line.startswith("created:"))
+    text[k] = "created: !!timestamp x"
+    cal.write_text("\n".join(text) + "\n")
+    with pytest.raises(CalibrationFileError, match=rf"line {k + 1}: 'x' is not a valid !!timestamp"):
+        load_calibration(cal)
+
+
+def test_two_outputs_to_one_port_and_an_avatar_that_is_not_a_path_are_refused(tmp_path):
+    from tracker_daemon.app.config import ConfigError, config_from_dict
+
+    with pytest.raises(ConfigError, match=r"outputs\[1\]: sends to 127.0.0.1:9000, as outputs\[0\] does"):
+        config_from_dict({"outputs": [{"kind": "vmc", "port": 9000}, {"kind": "vrchat"}]}, "c.yaml")
+    with pytest.raises(ConfigError, match=r"outputs\[1\]: sends to 127.0.0.1:39539"):
+        config_from_dict({"outputs": ["vmc", "vmc"]}, "c.yaml")
+    assert len(config_from_dict({"outputs": ["vmc", "vmc:127.0.0.1:39540", "vrchat"]}, "c.yaml").outputs) == 3
+    with pytest.raises(ConfigError, match=r"outputs\[0\].avatar: must be the path of a .vrm file, found 5"):
+        config_from_dict({"outputs": [{"kind": "vmc", "avatar": 5}]}, "c.yaml")
+
+
+def test_record_refuses_decimals_that_would_round_the_poses_away(tmp_path):
+    out = tmp_path / "r.jsonl"
+    for d in ("0", "-1", "3", "18"):
+        _one_line_error(_cli("record", "--log", str(WALK_LOG), "--out", str(out), "--decimals", d),
+                        "--decimals must be 4 to 17")
+    assert not out.exists()
+    r = _cli("record", "--log", str(WALK_LOG), "--out", str(out), "--decimals", "4")
+    assert r.returncode == 0, r.stderr
+    assert len(read_poselog(out).frames) > 100

@@ -58,6 +58,10 @@ def main(argv: list[str] | None = None) -> int:
     if not args.command:
         parser.print_help()
         return EXIT_USER_ERROR
+    empty = empty_option(parser, args)
+    if empty:
+        print(f"sparseposer-daemon {args.command}: error: {empty}", file=sys.stderr)
+        return EXIT_USER_ERROR
     listener = _LogWriter()
     try:
         return int(COMMANDS[args.command].run(args) or 0)
@@ -73,6 +77,28 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USER_ERROR
     finally:
         listener.stop()
+
+
+# The options that name a file or a folder (by their metavar): an empty one is refused, not read as the default.
+PATH_METAVARS = frozenset({"FILE", "LOG", "OUT", "PATH", "DIR", "FILE.vrm"})
+
+
+def empty_option(parser: argparse.ArgumentParser, args: argparse.Namespace) -> str | None:
+    """The first path option given an empty value, as one line, or None. ``--out ""`` (an unset variable in a
+    script) must not mean the default: for ``calibrate`` that is overwriting the user's calibration."""
+    subparsers = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    command = getattr(args, "command", None)
+    actions = subparsers[0].choices[command]._actions if subparsers and command else parser._actions
+    for action in actions:
+        if not action.option_strings or action.metavar not in PATH_METAVARS:  # (hosts and the rest: their own checks)
+            continue
+        value = getattr(args, action.dest, None)
+        if value == action.default:
+            continue
+        for v in value if isinstance(value, list) else [value]:
+            if isinstance(v, str) and not v.strip():
+                return f"{action.option_strings[-1]} was given an empty path; give one, or leave the option out"
+    return None
 
 
 def _one_line(e: BaseException) -> str:

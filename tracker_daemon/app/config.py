@@ -122,8 +122,15 @@ class DaemonConfig:
             raise ConfigError(f"{w}view_port: must be 1..65535, found {self.view_port!r}")
         if self.backend == "replay" and not self.log:
             raise ConfigError(f"{w}log: the replay backend needs a pose log (log: FILE or --log FILE)")
+        sent_to: dict[tuple[str, int], int] = {}
         for i, o in enumerate(self.outputs):
             _check_output(o, f"{w}outputs[{i}]")
+            # two streams into one port reach the receiver interleaved: a body that jumps between them
+            to = (str(o.host or "").strip().lower(), o.port if o.port is not None else DEFAULT_PORTS.get(o.kind, -1))
+            if to in sent_to:
+                raise ConfigError(f"{w}outputs[{i}]: sends to {to[0]}:{to[1]}, as outputs[{sent_to[to]}] does "
+                                  "(one stream a port: give one of them another port)")
+            sent_to[to] = i
         return self
 
 
@@ -234,6 +241,8 @@ def _parse_output(d: Any, where: str) -> OutputConfig:
     opts = {k: v for k, v in d.items() if k not in ("kind", "host", "port")}
     if "trackers" in opts and not isinstance(opts["trackers"], (str, list)):
         raise ConfigError(f"{where}.trackers: must be a list of tracker names, found {opts['trackers']!r}")
+    if opts.get("avatar") is not None and not isinstance(opts["avatar"], str):
+        raise ConfigError(f"{where}.avatar: must be the path of a .vrm file, found {opts['avatar']!r}")
     return OutputConfig(kind=_normalise_kind(kind), host=host, port=port, options=opts)
 
 

@@ -26,6 +26,10 @@ from tracker_daemon.tracking.sensors import DeviceClass
 
 log = logging.getLogger(__name__)
 
+# The matrix values' decimals a recording may be written with: 4 keeps a rotation to about 1e-4 rad and a
+# position to 0.1 mm; 17 is all a float64 has.
+MIN_DECIMALS, MAX_DECIMALS = 4, 17
+
 
 def record(
     backend: Any,
@@ -80,7 +84,7 @@ def add_record_parser(subparsers: argparse._SubParsersAction) -> argparse.Argume
     p.add_argument("--out", required=True, metavar="LOG", help="pose log to write, e.g. session.jsonl.gz")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     p.add_argument("--rate", type=float, default=60.0, metavar="HZ", help="polling rate (default 60)")
-    p.add_argument("--decimals", type=int, default=6, help="decimals of the matrix values (default 6)")
+    p.add_argument("--decimals", type=int, default=6, help=f"decimals of the matrix values ({MIN_DECIMALS}-{MAX_DECIMALS}, default 6)")
     p.add_argument("--base-stations", action="store_true", help="record base stations (TrackingReference) too")
     p.add_argument("--log", default=None, metavar="FILE", help="re-record a pose log instead of SteamVR (as fast as possible)")
     return p
@@ -91,6 +95,8 @@ def run_record(args: argparse.Namespace) -> int:
         raise UserError(f"--rate must be a positive number, found {args.rate:g}")
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise UserError(f"--duration must be a positive number of seconds, found {args.duration:g}")
+    if not MIN_DECIMALS <= args.decimals <= MAX_DECIMALS:  # fewer rounds the rotations away (0: to integers)
+        raise UserError(f"--decimals must be {MIN_DECIMALS} to {MAX_DECIMALS}, found {args.decimals}")
     problem = check_output_path(args.out, "--out")
     if problem:
         raise UserError(problem)

@@ -97,6 +97,42 @@ def load_yaml(text: str, allow_aliases: bool = True) -> Any:
         if root is None:
             return None
         _check_aliases(root, allow_aliases)
-        return loader.construct_document(root)
+        try:
+            return loader.construct_document(root)
+        except (KeyError, AttributeError, ValueError, TypeError, OverflowError):
+            # PyYAML's constructors fail with bare Python errors on an explicit tag whose value does not fit
+            # it (``!!bool maybe``: KeyError, ``!!timestamp x``: AttributeError): the line and the value
+            raise _bad_tagged_value(root) from None
     finally:
         loader.dispose()
+
+
+class TagError(yaml.MarkedYAMLError):
+    """A value that does not fit its explicit tag (``!!float abc``)."""
+
+
+def _bad_tagged_value(root: yaml.Node) -> yaml.YAMLError:
+    """The first scalar, in file order, that its own tag cannot build (each tried alone, by a fresh loader)."""
+    stack, seen = [root], set()
+    scalars = []
+    while stack:
+        node = stack.pop()
+        if id(node) in seen:
+            continue
+        seen.add(id(node))
+        if isinstance(node, yaml.ScalarNode):
+            scalars.append(node)
+        elif isinstance(node, yaml.SequenceNode):
+            stack.extend(node.value)
+        elif isinstance(node, yaml.MappingNode):
+            stack.extend(n for pair in node.value for n in pair)
+    for node in sorted(scalars, key=lambda n: (n.start_mark.line, n.start_mark.column)):
+        probe = _StrictLoader("")
+        try:
+            probe.construct_object(node)
+        except (KeyError, AttributeError, ValueError, TypeError, OverflowError):
+            tag = node.tag.rsplit(":", 1)[-1]
+            return TagError(None, None, f"{node.value!r} is not a valid !!{tag}", node.start_mark)
+        finally:
+            probe.dispose()
+    return TagError(None, None, "a value does not fit its tag", root.start_mark)
