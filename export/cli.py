@@ -31,6 +31,7 @@ from export.bench import format_table, run_bench, write_json
 from export.onnx_export import DEFAULT_OPSET, export_model, export_reach_graph
 from model.checkpoint import load_checkpoint
 from tracker_daemon.engines import metadata as mm
+from tracker_daemon.files.atomic import check_output_path
 from tracker_daemon.paths import DEFAULT_MODEL_DIR, REACH_GRAPH
 
 
@@ -95,10 +96,21 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     rt_path, st_path = out / mm.REALTIME_FILE, out / mm.STATIC_FILE
     if not args.no_export:
+        problem = check_output_path(rt_path, "--out")  # before the minutes of export, not after them
+        if problem:
+            print(f"sparseposer-export: {problem}", file=sys.stderr)
+            return 2
         try:
             res = export_model(loaded, out, dynamic_batch=args.dynamic_batch, opset=args.opset or DEFAULT_OPSET,
                                last_only=not args.full_window, phases=args.phases, reach=not args.no_reach,
                                smoothing=not args.no_smoothing)
+        except KeyboardInterrupt:
+            print(f"sparseposer-export: interrupted; {out} was not changed", file=sys.stderr)
+            return 130
+        except OSError as e:  # a folder that cannot be written, a full disk: the pair there is as it was
+            print(f"sparseposer-export: cannot write {e.filename or out} ({e.strerror or e}); the model there "
+                  "was not changed", file=sys.stderr)
+            return 2
         except (RuntimeError, ValueError) as e:
             print(f"sparseposer-export: {e}", file=sys.stderr)
             return 1

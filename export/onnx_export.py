@@ -36,7 +36,7 @@ from tracker_daemon.engines import metadata as mm
 from tracker_daemon.engines.reach import ReachStep
 from tracker_daemon.engines.reach_session import REACH_INPUTS, REACH_OUTPUT, reach_props
 from tracker_daemon.engines.smoothing import OPEN_CHORD
-from tracker_daemon.files.atomic import write_atomic
+from tracker_daemon.files.atomic import AtomicFile, write_atomic
 from tracker_daemon.kinematics import quat
 from tracker_daemon.kinematics.skeleton import (
     N_JOINTS,
@@ -89,14 +89,20 @@ def _to_onnx(module: nn.Module, args: tuple, input_names: list[str], output_name
 
 
 def finalize(proto, meta, path: Path, ort_optimize: bool = True) -> Path:
+    """:func:`finalized` written atomically to ``path``."""
+    path = Path(path)
+    write_atomic(path, finalized(proto, meta, ort_optimize))
+    return path
+
+
+def finalized(proto, meta, ort_optimize: bool = True) -> bytes:
     """Metadata in, onnx.checker, onnxruntime's (portable, basic-level) offline graph
-    optimisation, checker again, atomic write."""
+    optimisation, checker again: the file's bytes (self-contained: no external data)."""
     import onnx
     import onnxruntime as ort
 
     write_metadata(proto, meta)
     onnx.checker.check_model(proto, full_check=True)
-    path = Path(path)
     with tempfile.TemporaryDirectory() as td:
         raw = Path(td) / "raw.onnx"
         onnx.save(proto, str(raw))
@@ -113,8 +119,7 @@ def finalize(proto, meta, path: Path, ort_optimize: bool = True) -> Path:
             final = onnx.load(str(opt))
             write_metadata(final, meta)  # keep the exact props, whatever the optimiser wrote
             onnx.checker.check_model(final, full_check=True)
-        write_atomic(path, final.SerializeToString())  # self-contained: no external data
-    return path
+        return final.SerializeToString()
 
 
 def export_model(checkpoint: str | Path | Loaded, out_dir: str | Path, *, dynamic_batch: bool = False,
@@ -149,8 +154,8 @@ def export_model(checkpoint: str | Path | Loaded, out_dir: str | Path, *, dynami
     s_names = static_output_names(len(feats))
 
     static_proto = _to_onnx(static, (one,), [mm.IN_OFFSETS], s_names, opset)
-    static_path = finalize(static_proto, metadata_for(loaded, GRAPH_STATIC, static_outputs=s_names, opset=opset,
-                                                      producer=producer, phases=K), out_dir / static_name, ort_optimize)
+    static_bytes = finalized(static_proto, metadata_for(loaded, GRAPH_STATIC, static_outputs=s_names, opset=opset,
+                                                        producer=producer, phases=K), ort_optimize)
     wp, wr, _ = synthetic_world_windows(cfg.window, n=1)
     window = (torch.as_tensor(wp[0], dtype=torch.float64), torch.as_tensor(wr[0], dtype=torch.float64))
     inputs, names, outputs = (*window, one), [mm.IN_WINDOW_POS, mm.IN_WINDOW_ROT, mm.IN_OFFSETS], mm.TICK_OUTPUTS
@@ -168,7 +173,10 @@ def export_model(checkpoint: str | Path | Loaded, out_dir: str | Path, *, dynami
     rt_meta = metadata_for(loaded, GRAPH_REALTIME, static_graph=static_name, static_outputs=s_names, opset=opset,
                            producer=producer, phases=K, reach=settings, smoothing=smooth_settings,
                            sign_band=tick.front.sign_band)
-    rt_path = finalize(rt_proto, rt_meta, out_dir / realtime_name, ort_optimize)
+    rt_bytes = finalized(rt_proto, rt_meta, ort_optimize)
+    # The pair replaced together, once both are built: an export stopped or failing half-way leaves the folder's
+    # pair as it was (a new static encoder beside an old tick graph is a model that does not load).
+    static_path, rt_path = write_pair([(out_dir / static_name, static_bytes), (out_dir / realtime_name, rt_bytes)])
     res = ExportResult(rt_path, static_path, opset=opset, files=[static_path, rt_path])
     if dynamic_batch:
         res.batch = export_network(loaded, out_dir / batch_name, phases=K, dynamic_batch=True, opset=opset,
@@ -178,6 +186,24 @@ def export_model(checkpoint: str | Path | Loaded, out_dir: str | Path, *, dynami
         res.parity = verify_parity(loaded, res.realtime, res.static, res.batch, K)
     log.info("exported %s", ", ".join(str(p) for p in res.files))
     return res
+
+
+def write_pair(files: list[tuple[Path, bytes]]) -> list[Path]:
+    """Each file written beside its target first, then all renamed into place, one after the other (the
+    renames take microseconds; the writes before them are where a full disk or a Ctrl+C shows)."""
+    pending = []
+    try:
+        for path, data in files:
+            f = AtomicFile(path)
+            pending.append(f)
+            f.file.write(data)
+        for f in pending:
+            f.commit()
+    finally:
+        for f in pending:
+            if not f.done:  # (a failure or an interrupt before its rename: its temporary file goes)
+                f.discard()
+    return [f.path for f in pending]
 
 
 def export_reach_graph(path: str | Path = REACH_GRAPH, *, opset: int = DEFAULT_OPSET,

@@ -75,7 +75,11 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> Loaded:
         path = path / CHECKPOINT_NAME
     if not path.exists():
         raise FileNotFoundError(f"{path}: no checkpoint there")
-    ckpt = torch.load(path, map_location=map_location, weights_only=False)
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as e:  # pickle's, zipfile's, torch's own: a file that is not one, or truncated
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise ValueError(f"{path}: not a readable checkpoint ({type(e).__name__}: {first[:160]})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise ValueError(f"{path}: not a SparsePoser checkpoint (field 'format')")
     if ckpt.get("version") != VERSION:

@@ -35,6 +35,7 @@ from tracker_daemon.kinematics import dualquat, fk, quat
 from tracker_daemon.kinematics.skeleton import JOINT_NAMES, PARENTS, SPARSE_JOINTS
 from tracker_daemon.motion.resample import resample
 from tracker_daemon.motion.retarget import load_canonical
+from tracker_daemon.paths import DEFAULT_MODEL_DIR
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -410,3 +411,28 @@ def test_cli_bench_writes_the_json(onnx_model, loaded, tmp_path):
             res["onnxruntime"]["p50_ms"] - res["onnxruntime_no_reach"]["p50_ms"], abs=1e-3)
     assert res["machine"]["cores"] >= 1
     assert "ratio torch/ort p50" in r.stdout
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="SIGINT to a child is POSIX-only here")
+def test_an_interrupted_export_leaves_the_folders_pair_as_it_was(tmp_path):
+    """The static encoder and the tick graph are one model: an export stopped half-way (Ctrl+C, a full
+    disk) must not leave a new one beside an old other (a model that no longer loads). Both are built first,
+    then renamed into place together."""
+    import hashlib
+    import shutil
+    import signal
+    import time
+
+    out = tmp_path / "model"
+    out.mkdir()
+    for name in ("sparseposer.onnx", "sparseposer_static.onnx"):
+        shutil.copy(DEFAULT_MODEL_DIR / name, out / name)
+    before = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in out.iterdir()}
+    p = subprocess.Popen([sys.executable, "-m", "export.cli", "--out", str(out)], cwd=REPO,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(5.0)  # tracing the graphs (the whole export takes ~20 s here; the renames come last)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert err.strip().splitlines()[-1] == f"sparseposer-export: interrupted; {out} was not changed"
+    assert {q.name: hashlib.sha256(q.read_bytes()).hexdigest() for q in out.iterdir()} == before  # no .tmp left
