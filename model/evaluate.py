@@ -29,7 +29,7 @@ from tracker_daemon.engines import analytic_ik
 from tracker_daemon.engines.onnx_engine import OnnxPoseEngine
 from tracker_daemon.engines.reach import ReachStep
 from tracker_daemon.engines.smoothing import DEFAULT_SMOOTHING, min_alpha, smooth
-from tracker_daemon.files.atomic import write_atomic
+from tracker_daemon.files.atomic import check_output_path, write_atomic
 from tracker_daemon.kinematics import fk, quat
 from tracker_daemon.kinematics.skeleton import PARENTS, SPARSE_JOINTS
 from tracker_daemon.motion.resample import resample
@@ -381,6 +381,10 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--scale must be > 0")
         if args.phases is not None and not 1 <= args.phases <= 8:
             raise ValueError("--phases must be in 1..8")
+        for path, flag in ((args.json, "--json"), (args.report and Path(args.report) / "report.json", "--report")):
+            problem = check_output_path(path, flag) if path else None  # before the evaluation, not after it
+            if problem:
+                raise ValueError(problem)
         files, split_desc = _eval_files(args)
         files = pick_files(files, args.max_files)
         if not files:

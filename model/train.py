@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import signal
 import sys
@@ -37,6 +38,7 @@ from model.ik import LearnedIK, with_head_network
 from model.split import SPLITS, make_split, parse_styles, split_hash
 from model.train_log import Progress, append_log, fmt_time, plot_losses
 from model.trainer import Trainer, lr_at
+from tracker_daemon.files.atomic import check_output_path
 from tracker_daemon.motion.retarget import JointMap
 
 log = logging.getLogger("sparseposer.train")
@@ -120,9 +122,19 @@ def _run(args, dd: distributed.Dist) -> int:
     level = (logging.DEBUG if args.verbose else logging.INFO) if dd.main else logging.WARNING
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     torch.set_num_threads(max(1, args.threads))
+    if args.batch_size is not None and args.batch_size < 1:
+        return _fail(f"--batch-size must be at least 1, found {args.batch_size}")
+    if args.lr is not None and not (math.isfinite(args.lr) and args.lr > 0):
+        return _fail(f"--lr must be a positive number, found {args.lr:g}")
     out = Path(args.out)
     if dd.main:
-        out.mkdir(parents=True, exist_ok=True)
+        problem = check_output_path(out / CHECKPOINT_NAME, "--out")  # a file in the way, a folder not writable
+        if problem:
+            return _fail(problem)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            return _fail(f"--out {out}: cannot create it ({e.strerror or e})")
     ckpt_path = out / CHECKPOINT_NAME
     resume = ckpt_path.exists() and not args.fresh
     if args.resume and not resume:

@@ -121,3 +121,33 @@ def test_the_style_split_is_named_in_the_config_and_the_checkpoint(tmp_path, bun
                                   "--cache-dir", str(tmp_path / "cache"), "--files-limit", "4"]) == 0
     assert "random split instead" in caplog.text
     assert load_checkpoint(tmp_path / "fallback").config.split == "random"
+
+
+def test_bad_options_and_paths_are_one_line_before_any_work(tmp_path, capsys):
+    """Found by the 25 Dec review: --lr nan and --batch-size 0 were tracebacks minutes in, a file in the
+    way of --out a traceback; a file that is not a checkpoint (--init-from) a pickle error."""
+    from model.train import main as train_main
+
+    (tmp_path / "afile").write_text("x")
+    for argv, words in ((["--lr", "nan"], "--lr must be a positive number, found nan"),
+                        (["--lr", "-1"], "--lr must be a positive number, found -1"),
+                        (["--batch-size", "0"], "--batch-size must be at least 1, found 0"),
+                        (["--init-from", str(tmp_path / "afile")], "not a readable checkpoint")):
+        out = tmp_path / "run"
+        assert train_main(["--out", str(out), "--max-steps", "1", *argv]) != 0
+        err = capsys.readouterr().err.strip().splitlines()
+        assert words in err[-1] and "Traceback" not in "\n".join(err), err
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+    assert train_main(["--out", str(tmp_path / "afile" / "run"), "--max-steps", "1"]) != 0
+    assert "afile is a file, not a folder" in capsys.readouterr().err
+
+
+def test_eval_checks_its_outputs_before_evaluating(tmp_path, capsys, bundled_data_dir):
+    from model.evaluate import main as eval_main
+
+    (tmp_path / "afile").write_text("x")
+    data = ["--data", str(bundled_data_dir), "--max-files", "1"]
+    assert eval_main(["--json", str(tmp_path / "afile" / "e.json"), *data]) == 2
+    assert "--json" in capsys.readouterr().err
+    assert eval_main(["--model", str(tmp_path / "afile"), *data]) == 2
+    assert "not a readable checkpoint" in capsys.readouterr().err
