@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -377,8 +378,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--method: unknown {', '.join(bad) or '(none)'}; choose from {', '.join(METHODS)}")
         if args.future < 0:
             raise ValueError("--future must be >= 0")
-        if args.scale <= 0:
-            raise ValueError("--scale must be > 0")
+        if not (math.isfinite(args.scale) and args.scale > 0):
+            raise ValueError(f"--scale must be a positive number, found {args.scale:g}")
         if args.phases is not None and not 1 <= args.phases <= 8:
             raise ValueError("--phases must be in 1..8")
         for path, flag in ((args.json, "--json"), (args.report and Path(args.report) / "report.json", "--report")):

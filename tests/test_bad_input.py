@@ -276,3 +276,26 @@ def test_record_refuses_decimals_that_would_round_the_poses_away(tmp_path):
     r = _cli("record", "--log", str(WALK_LOG), "--out", str(out), "--decimals", "4")
     assert r.returncode == 0, r.stderr
     assert len(read_poselog(out).frames) > 100
+
+
+def test_a_host_that_no_lookup_could_answer_is_refused_when_the_config_is_read():
+    """Spaces and punctuation, or an IPv4 number over 255, used to pass and only warn once running."""
+    from tracker_daemon.app.config import ConfigError, config_from_dict
+
+    for host, words in (("bad host!", "' ' cannot be in a host name"), ("256.1.1.1", "not an IPv4 address"),
+                        ("pc;rm", "';' cannot be in a host name")):
+        with pytest.raises(ConfigError, match=rf"outputs\[0\].host: {host!r} is not a valid host name"):
+            config_from_dict({"outputs": [{"kind": "vrchat", "host": host}]}, "c.yaml")
+        from tracker_daemon.outputs.osc_sender import host_name_problem
+
+        assert words in host_name_problem(host)
+    for host in ("localhost", "my-pc.local", "192.168.0.9", "::1", "fe80::1%eth0", "bücher.example"):
+        assert config_from_dict({"outputs": [{"kind": "vrchat", "host": host}]}, "c.yaml").outputs[0].host == host
+
+
+def test_a_number_yaml_reads_as_text_says_how_to_write_it():
+    from tracker_daemon.app.config import ConfigError, config_from_dict
+
+    with pytest.raises(ConfigError, match=r"rate_hz: must be a number, found '1e3' \(YAML reads it as text: "
+                                          r"write 1000.0\)"):
+        config_from_dict({"rate_hz": "1e3"}, "c.yaml")

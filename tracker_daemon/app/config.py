@@ -297,7 +297,13 @@ def config_from_dict(doc: Any, source: str = "<config>", base: Path | None = Non
             if not nullable:
                 raise ConfigError(f"{source}: {key}: must be {_expect(types)}, found null")
         elif not _type_ok(v, types):
-            raise ConfigError(f"{source}: {key}: must be {_expect(types)}, found {v!r}")
+            hint = ""
+            if isinstance(v, str) and float in types:
+                try:
+                    hint = f" (YAML reads it as text: write {float(v)!r})" if math.isfinite(float(v)) else ""
+                except ValueError:
+                    pass
+            raise ConfigError(f"{source}: {key}: must be {_expect(types)}, found {v!r}{hint}")
         if v is not None and float in types:
             try:
                 v = float(v)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 import socket
 import struct
 import threading
@@ -169,11 +170,22 @@ class OutputStats:
 def host_name_problem(host: str) -> str | None:
     """Why ``host`` cannot be resolved at all (say, an empty or 64+ character label), or None.
     The same check getaddrinfo's IDNA step makes, without a lookup."""
+    host = str(host)
+    odd = next((c for c in host if c.isspace() or c in _NOT_IN_HOSTS), None)
+    if odd is not None:
+        return f"{odd!r} cannot be in a host name or an address"
+    if _DOTTED_QUAD.fullmatch(host) and any(int(n) > 255 for n in host.split(".")):
+        return "not an IPv4 address (each of its four numbers is 0 to 255)"
     try:
-        str(host).encode("idna")
+        host.encode("idna")
     except UnicodeError as e:
         return str(e)
     return None
+
+
+# ASCII punctuation that no host name, IPv4 or IPv6 address (with its %zone) holds
+_NOT_IN_HOSTS = frozenset('!"#$&\'()*+,/;<=>?@\\^`{|}~')
+_DOTTED_QUAD = re.compile(r"\d+\.\d+\.\d+\.\d+")
 
 
 class OSCSender:
