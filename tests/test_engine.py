@@ -99,6 +99,20 @@ def test_refuses_wrong_sparse_joints_format_and_skeleton(onnx_model, tmp_path):
     assert "metadata field 'window' unreadable" in _refusal(path)
 
 
+def test_damaged_metadata_names_its_field(onnx_model, tmp_path):
+    """Found by the 25 Dec review: a damaged 'config' or 'opset' said only what json or int said, a
+    'static_graph' pointing out of the folder said "Invalid name", and an fps of nan was taken."""
+    path = _copy_with(onnx_model, tmp_path, config="{not json")
+    assert _refusal(path).startswith("sparseposer.onnx: metadata field 'config' unreadable ('{not json'")
+    path = _copy_with(onnx_model, tmp_path, opset="abc")
+    assert _refusal(path).startswith("sparseposer.onnx: metadata field 'opset' unreadable ('abc'")
+    path = _copy_with(onnx_model, tmp_path, static_graph="../../etc/passwd")
+    assert _refusal(path) == ("sparseposer.onnx: metadata field 'static_graph' expected a file name beside it, "
+                              "found '../../etc/passwd'")
+    path = _copy_with(onnx_model, tmp_path, fps="nan")
+    assert _refusal(path) == "sparseposer.onnx: metadata field 'fps' expected a positive frame rate, found nan"
+
+
 def test_refuses_a_static_graph_from_another_export(onnx_model, tmp_path):
     path = _copy_with(onnx_model, tmp_path, which=mm.STATIC_FILE, model_version="step1-000000000000")
     msg = _refusal(path)

@@ -49,7 +49,9 @@ sign convention from tick to tick (all four read); version-1 files
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
@@ -184,6 +186,10 @@ class ModelMetadata:
                                 f"{', '.join(map(str, SUPPORTED_FORMAT_VERSIONS))}, found {fv} "
                                 + ("(an export of an older version: re-export the checkpoint with sparseposer-export)"
                                    if fv < FORMAT_VERSION else "(unknown format version)"))
+        static = props.get("static_graph", "")
+        if static and (Path(static).name != static or static in (".", "..")):  # beside this file, nowhere else
+            raise MetadataError(f"{source}: metadata field 'static_graph' expected a file name beside it, "
+                                f"found {static[:60]!r}")
         known = {"format", "format_version", "graph", "batch", "joint_names", "parents", "reference_offsets",
                  "sparse_joints", "sparse_joint_names", "window", "fps", "future_frames", "model_version",
                  "training_split_hash", "static_graph", "static_outputs", "opset", "producer", "config", "phases",
@@ -201,15 +207,15 @@ class ModelMetadata:
             training_split_hash=_parse(props, "training_split_hash", str, source),
             format_version=fv,
             batch=props.get("batch", "1"),
-            static_graph=props.get("static_graph", ""),
+            static_graph=static,
             static_outputs=_parse(props, "static_outputs", _json_list(str), source) if "static_outputs" in props else [],
-            opset=int(props.get("opset", "0") or 0),
+            opset=_parse(props, "opset", int, source) if props.get("opset") else 0,
             producer=props.get("producer", ""),
             phases=_parse(props, "phases", int, source) if "phases" in props else 1,
             reach=_parse(props, "reach", _json_dict, source) if props.get("reach") else {},  # absent: none
             smoothing=_parse(props, "smoothing", _json_dict, source) if props.get("smoothing") else {},
             sign_band=_parse(props, "sign_band", float, source) if props.get("sign_band") else 0.0,
-            config=json.loads(props["config"]) if props.get("config") else {},
+            config=_parse(props, "config", _json_dict, source) if props.get("config") else {},
             extra={k: v for k, v in props.items() if k not in known},
         )
 
@@ -263,7 +269,7 @@ class ModelMetadata:
             if err > OFFSET_TOLERANCE:
                 j = int(np.unravel_index(np.argmax(np.abs(found - exp)), exp.shape)[0])
                 raise bad("reference_offsets", f"{exp[j].tolist()} at joint {j}", f"{found[j].tolist()}")
-        if self.fps <= 0:
+        if not (math.isfinite(self.fps) and self.fps > 0):
             raise bad("fps", "a positive frame rate", self.fps)
         if not 1 <= self.phases <= max(1, self.window // 2):
             raise bad("phases", f"1..{max(1, self.window // 2)}", self.phases)
