@@ -180,3 +180,26 @@ def test_view_without_viser_is_one_line(tmp_path):
     assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
     err = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(err) == 1 and "sparseposer-daemon[view]" in err[0], r.stderr
+
+
+def test_a_taken_port_moves_the_view_and_says_where(caplog):
+    """viser moves on from a taken port; the new address is a warning (seen with --quiet too), not only the
+    URL line that --quiet leaves out."""
+    import logging
+    import socket
+
+    held = socket.socket()
+    held.bind(("127.0.0.1", 0))
+    held.listen(1)
+    port = held.getsockname()[1]
+    try:
+        with caplog.at_level(logging.WARNING, logger="tracker_daemon.view.output"):
+            view = start_view(port)
+        try:
+            assert view.port != port
+            assert any(f"port {port} was taken: it is on http://127.0.0.1:{view.port} instead" in r.getMessage()
+                       for r in caplog.records)
+        finally:
+            view.close()
+    finally:
+        held.close()

@@ -85,8 +85,11 @@ class LiveView:
             self._stop_process()
             self.feed.close()
             raise ViewError(str(value))
-        self.port = int(value)
-        log.info("live view on %s", self.url)
+        asked, self.port = self.port, int(value)
+        if self.port != asked:  # viser moves on from a taken (or privileged) port: say where, even when quiet
+            log.warning("the live view's port %d was taken: it is on %s instead", asked, self.url)
+        else:
+            log.info("live view on %s", self.url)
 
     @property
     def url(self) -> str:
