@@ -159,7 +159,8 @@ def test_not_a_vrm_and_missing_bones_are_one_line(tmp_path):
     plain = build_vrm(tmp_path / "plain.glb", "1", extension=False)
     handless = build_vrm(tmp_path / "handless.vrm", "0", drop=("LeftHand",))
     cases = [(txt, "not a VRM"), (plain, "not a VRM (no VRMC_vrm or VRM extension)"),
-             (handless, "lacks required bones: leftHand"), (tmp_path / "missing.vrm", "no such avatar file")]
+             (handless, "lacks required bones: leftHand"), (tmp_path / "missing.vrm", "no such avatar file"),
+             (tmp_path, "is a folder, not an avatar file")]
     for path, words in cases:
         with pytest.raises(AvatarError) as e:
             load_avatar(path)

@@ -132,6 +132,8 @@ def load_avatar(path: str | Path) -> Avatar:
         from pygltflib import GLTF2
     except ImportError:
         raise AvatarError(f"{where}: reading a VRM needs pygltflib: pip install 'sparseposer-daemon[avatar]'") from None
+    if p.is_dir():
+        raise AvatarError(f"{where}: is a folder, not an avatar file (give the .vrm file itself)")
     if not p.is_file():
         raise AvatarError(f"{where}: no such avatar file")
     with open(p, "rb") as f:
