@@ -57,6 +57,8 @@ def parse_roles(spec: str | None) -> dict[str, Role]:
         if "=" not in item:
             raise CalibrationError(f"--roles: {item!r} is not SERIAL=ROLE")
         serial, name = (x.strip() for x in item.split("=", 1))
+        if not serial:  # (said before the T-pose, not after it as "no tracked device with serial ''")
+            raise CalibrationError(f"--roles: {item!r} has no serial before the '='")
         role = normalize_role(name)
         if serial in out and out[serial] != role:
             raise CalibrationError(f"--roles: {serial} is given two roles ({out[serial]}, {role})")

@@ -310,6 +310,8 @@ def test_two_devices_fighting_for_a_role(frames0, synth_logs):
         calibrate(frames0[:150], overrides={"LHR-NOPE": "Hips"})
     with pytest.raises(CalibrationError, match="unknown role 'Elbow'"):
         parse_roles("LHR-1=Elbow")
+    with pytest.raises(CalibrationError, match="--roles: '=Head' has no serial before the '='"):
+        parse_roles("=Head")
 
 
 def _move(serial, dp):
