@@ -120,3 +120,20 @@ def free_udp_port() -> int:
     port = s.getsockname()[1]
     s.close()
     return port
+
+
+def resource_warnings_of(make, refused: list[dict]) -> list:
+    """The ResourceWarnings left after ``make(**kw)`` raised ValueError for each ``kw`` (a socket opened
+    before the option was refused shows here once collected)."""
+    import gc
+    import warnings
+
+    import pytest
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ResourceWarning)
+        for kw in refused:
+            with pytest.raises(ValueError):
+                make(**kw)
+        gc.collect()
+    return [w for w in caught if issubclass(w.category, ResourceWarning)]

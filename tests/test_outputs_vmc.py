@@ -201,13 +201,7 @@ def test_vmc_real_mocap_raise_left_hand_round_trip(rx, bundled_data_dir):
 
 def test_vmc_refused_options_leave_no_socket_open():
     """A refused calibration state or mode is found before the UDP socket opens (no socket leaks)."""
-    import gc
-    import warnings
+    from output_frames import resource_warnings_of
 
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", ResourceWarning)
-        for kw in ({"calibration_state": "bogus"}, {"calibration_mode": "bogus"}):
-            with pytest.raises(ValueError):
-                VMCOutput("127.0.0.1", 9, **kw)
-        gc.collect()
-    assert not [w for w in caught if issubclass(w.category, ResourceWarning)]
+    assert not resource_warnings_of(lambda **kw: VMCOutput("127.0.0.1", 9, **kw),
+                                    [{"calibration_state": "bogus"}, {"calibration_mode": "bogus"}])

@@ -129,13 +129,6 @@ def test_vrchat_bad_tracker_config(bad):
 def test_vrchat_refused_options_leave_no_socket_open():
     """A refused option is found before the UDP socket opens: nothing left for the garbage collector to
     warn about (a caller that retries with corrected options must not leak one socket a try)."""
-    import gc
-    import warnings
+    from output_frames import resource_warnings_of
 
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", ResourceWarning)
-        for kw in ({"trackers": "nose"}, {"send_head": "false"}):
-            with pytest.raises(ValueError):
-                VRChatOutput("127.0.0.1", 9, **kw)
-        gc.collect()
-    assert not [w for w in caught if issubclass(w.category, ResourceWarning)]
+    assert not resource_warnings_of(lambda **kw: VRChatOutput("127.0.0.1", 9, **kw), [{"trackers": "nose"}, {"send_head": "false"}])
