@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import argparse
 import logging
+import re
+import signal
 import sys
 from pathlib import Path
 
@@ -100,20 +102,24 @@ def main(argv: list[str] | None = None) -> int:
         if problem:
             print(f"sparseposer-export: {problem}", file=sys.stderr)
             return 2
+        interrupted = _Interrupted()
         try:
-            res = export_model(loaded, out, dynamic_batch=args.dynamic_batch, opset=args.opset or DEFAULT_OPSET,
-                               last_only=not args.full_window, phases=args.phases, reach=not args.no_reach,
-                               smoothing=not args.no_smoothing)
-        except KeyboardInterrupt:
-            print(f"sparseposer-export: interrupted; {out} was not changed", file=sys.stderr)
-            return 130
-        except OSError as e:  # a folder that cannot be written, a full disk: the pair there is as it was
-            print(f"sparseposer-export: cannot write {e.filename or out} ({e.strerror or e}); the model there "
-                  "was not changed", file=sys.stderr)
-            return 2
-        except (RuntimeError, ValueError) as e:
-            print(f"sparseposer-export: {e}", file=sys.stderr)
-            return 1
+            with interrupted:
+                res = export_model(loaded, out, dynamic_batch=args.dynamic_batch, opset=args.opset or DEFAULT_OPSET,
+                                   last_only=not args.full_window, phases=args.phases, reach=not args.no_reach,
+                                   smoothing=not args.no_smoothing)
+        except BaseException as e:
+            if interrupted.seen or isinstance(e, KeyboardInterrupt):  # (torch's exporter may wrap the interrupt)
+                print(f"sparseposer-export: interrupted; {out} was not changed", file=sys.stderr)
+                return 130
+            if isinstance(e, OSError):  # a folder that cannot be written, a full disk: the pair there is as it was
+                print(f"sparseposer-export: cannot write {e.filename or out} ({e.strerror or e}); the model there "
+                      "was not changed", file=sys.stderr)
+                return 2
+            if isinstance(e, (RuntimeError, ValueError)):
+                print(f"sparseposer-export: {_first_line(e)}", file=sys.stderr)
+                return 1
+            raise
         for p in res.files:
             print(f"wrote {p} ({p.stat().st_size / 1e6:.2f} MB)")
         print("parity vs torch eager (max abs DQ error): "
@@ -126,6 +132,36 @@ def main(argv: list[str] | None = None) -> int:
             write_json(result, args.json)
             print(f"wrote {args.json}")
     return 0
+
+
+class _Interrupted:
+    """Ctrl+C during the export, noted: torch's exporter can turn the KeyboardInterrupt it catches into an
+    error of its own, which must still read as an interruption."""
+
+    def __init__(self) -> None:
+        self.seen = False
+        self._old = None
+
+    def _handler(self, signum, frame) -> None:
+        self.seen = True
+        raise KeyboardInterrupt
+
+    def __enter__(self) -> "_Interrupted":
+        try:
+            self._old = signal.signal(signal.SIGINT, self._handler)
+        except ValueError:  # not the main thread: no handler of ours
+            self._old = None
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+
+
+def _first_line(e: BaseException) -> str:
+    """An exception's first line, without terminal colours (torch's exporter writes pages of advice)."""
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(e)).strip()
+    return (text.splitlines() or [type(e).__name__])[0]
 
 
 if __name__ == "__main__":

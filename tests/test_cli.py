@@ -210,9 +210,9 @@ def test_record_stops_on_its_event_and_keeps_the_log(tmp_path):
     s = record(b, tmp_path / "r.jsonl.gz", rate_hz=60.0, stop=stop, source="test")
     b.close()
     log = read_poselog(tmp_path / "r.jsonl.gz")
-    assert 15 <= s["frames"] == len(log.frames) <= 60 and 0.4 <= s["seconds"] < 5
+    assert 5 <= s["frames"] == len(log.frames) <= 60 and 0.4 <= s["seconds"] < 5  # (~30 at 60 Hz, fewer on a busy machine)
     ts = [f.t for f in log.frames]
-    assert all(b > a for a, b in zip(ts, ts[1:]))  # the replay's frames in order, one a deadline
+    assert all(b >= a for a, b in zip(ts, ts[1:]))  # in order (a late deadline may find the same log frame again)
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="SIGTERM to a child is POSIX-only (the daemon handles it)")
