@@ -269,11 +269,11 @@ def test_two_outputs_to_one_port_and_an_avatar_that_is_not_a_path_are_refused(tm
 
 def test_record_refuses_decimals_that_would_round_the_poses_away(tmp_path):
     out = tmp_path / "r.jsonl"
-    for d in ("0", "-1", "3", "18"):
+    for d in ("0", "-1", "2", "18"):
         _one_line_error(_cli("record", "--log", str(WALK_LOG), "--out", str(out), "--decimals", d),
-                        "--decimals must be 4 to 17")
+                        "--decimals must be 3 to 17")
     assert not out.exists()
-    r = _cli("record", "--log", str(WALK_LOG), "--out", str(out), "--decimals", "4")
+    r = _cli("record", "--log", str(WALK_LOG), "--out", str(out), "--decimals", "3")
     assert r.returncode == 0, r.stderr
     assert len(read_poselog(out).frames) > 100
 

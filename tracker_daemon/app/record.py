@@ -26,9 +26,10 @@ from tracker_daemon.tracking.sensors import DeviceClass
 
 log = logging.getLogger(__name__)
 
-# The matrix values' decimals a recording may be written with: 4 keeps a rotation to about 1e-4 rad and a
-# position to 0.1 mm; 17 is all a float64 has.
-MIN_DECIMALS, MAX_DECIMALS = 4, 17
+# The matrix values' decimals a recording may be written with: 3 keeps a position to 0.5 mm and a rotation to
+# about 0.05 degrees (2 would be 5 mm and half a degree; 0 rounds the rotations to integers); 17 is all a
+# float64 has.
+MIN_DECIMALS, MAX_DECIMALS = 3, 17
 
 
 def record(
