@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import re
 import signal
 import sys
 from pathlib import Path
@@ -32,6 +31,7 @@ import torch
 from export.bench import format_table, run_bench, write_json
 from export.onnx_export import DEFAULT_OPSET, export_model, export_reach_graph
 from model.checkpoint import load_checkpoint
+from tracker_daemon.app.errors import first_line
 from tracker_daemon.engines import metadata as mm
 from tracker_daemon.files.atomic import check_output_path
 from tracker_daemon.paths import DEFAULT_MODEL_DIR, REACH_GRAPH
@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
                       "was not changed", file=sys.stderr)
                 return 2
             if isinstance(e, (RuntimeError, ValueError)):
-                print(f"sparseposer-export: {_first_line(e)}", file=sys.stderr)
+                print(f"sparseposer-export: {first_line(e)}", file=sys.stderr)
                 return 1
             raise
         for p in res.files:
@@ -156,12 +156,6 @@ class _Interrupted:
     def __exit__(self, *exc) -> None:
         if self._old is not None:
             signal.signal(signal.SIGINT, self._old)
-
-
-def _first_line(e: BaseException) -> str:
-    """An exception's first line, without terminal colours (torch's exporter writes pages of advice)."""
-    text = re.sub(r"\x1b\[[0-9;]*m", "", str(e)).strip()
-    return (text.splitlines() or [type(e).__name__])[0]
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ from model.config import ModelConfig
 from model.data import NormStats
 from model.generator import Generator
 from model.ik import LearnedIK
+from tracker_daemon.app.errors import first_line
 from tracker_daemon.files.atomic import AtomicFile
 
 log = logging.getLogger(__name__)
@@ -78,8 +79,7 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> Loaded:
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=False)
     except Exception as e:  # pickle's, zipfile's, torch's own: a file that is not one, or truncated
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-        raise ValueError(f"{path}: not a readable checkpoint ({type(e).__name__}: {first[:160]})") from None
+        raise ValueError(f"{path}: not a readable checkpoint ({type(e).__name__}: {first_line(e)[:160]})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise ValueError(f"{path}: not a SparsePoser checkpoint (field 'format')")
     if ckpt.get("version") != VERSION:

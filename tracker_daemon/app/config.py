@@ -49,9 +49,14 @@ class OutputConfig:
     port: int | None = None  # None: the kind's default (VMC 39539, VRChat 9000)
     options: dict[str, Any] = field(default_factory=dict)  # kind-specific (trackers, send_head, root, ...)
 
+    @property
+    def port_or_default(self) -> int | None:
+        """The port it sends to: its own, or its kind's default (None: a kind without one)."""
+        return self.port if self.port is not None else DEFAULT_PORTS.get(self.kind)
+
     def describe(self) -> str:
-        port = self.port if self.port is not None else DEFAULT_PORTS.get(self.kind, "?")
-        return f"{self.kind} -> {self.host}:{port}"
+        port = self.port_or_default
+        return f"{self.kind} -> {self.host}:{port if port is not None else '?'}"
 
 
 def default_outputs() -> list[OutputConfig]:
@@ -126,8 +131,8 @@ class DaemonConfig:
         for i, o in enumerate(self.outputs):
             _check_output(o, f"{w}outputs[{i}]")
             # two streams into one port reach the receiver interleaved: a body that jumps between them
-            to = (str(o.host or "").strip().lower(), o.port if o.port is not None else DEFAULT_PORTS.get(o.kind, -1))
-            if to in sent_to:
+            to = (str(o.host or "").strip().lower(), o.port_or_default)
+            if to[1] is not None and to in sent_to:
                 raise ConfigError(f"{w}outputs[{i}]: sends to {to[0]}:{to[1]}, as outputs[{sent_to[to]}] does "
                                   "(one stream a port: give one of them another port)")
             sent_to[to] = i
@@ -300,9 +305,11 @@ def config_from_dict(doc: Any, source: str = "<config>", base: Path | None = Non
             hint = ""
             if isinstance(v, str) and float in types:
                 try:
-                    hint = f" (YAML reads it as text: write {float(v)!r})" if math.isfinite(float(v)) else ""
+                    number = float(v)
                 except ValueError:
-                    pass
+                    number = math.nan
+                if math.isfinite(number):
+                    hint = f" (YAML reads it as text: write {number!r})"
             raise ConfigError(f"{source}: {key}: must be {_expect(types)}, found {v!r}{hint}")
         if v is not None and float in types:
             try:
