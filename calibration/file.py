@@ -30,6 +30,7 @@ per-user configuration folder (:func:`default_calibration_path`).
 from __future__ import annotations
 
 import datetime
+import difflib
 import logging
 import math
 import os
@@ -125,9 +126,11 @@ def to_dict(cal: Calibration) -> dict[str, Any]:
 
 
 def write_calibration(cal: Calibration, path: str | Path) -> Path:
-    """Write atomically: the old file (if any) stays untouched until the new one is complete."""
+    """Write atomically: the old file (if any) stays untouched until the new one is complete, and is
+    not replaced by one the daemon would refuse (:class:`CalibrationFileError`, naming the field)."""
     text = "# SparsePoser Walk-In-Avatar calibration (sparseposer-daemon calibrate)\n"
     text += yaml.safe_dump(to_dict(cal), sort_keys=False, default_flow_style=None, width=120)
+    parse_calibration(text, path)
     return write_atomic(path, text)
 
 
@@ -151,10 +154,24 @@ def _numbers(path: Path, field: str, v: Any, n: int) -> np.ndarray:
     return np.array(out)
 
 
-def _table(path: Path, field: str, v: Any) -> dict:
+def _table(path: Path, field: str | None, v: Any, keys: tuple[str, ...] | None = None) -> dict:
+    """``v`` as a mapping; with ``keys``, one whose keys are all among them (a misspelt optional key
+    would otherwise read as its default, silently)."""
     if not isinstance(v, dict):
         raise CalibrationFileError(path, field, f"must be a mapping, found {type(v).__name__}")
+    if keys is not None:
+        for k in v:
+            if k not in keys:
+                near = difflib.get_close_matches(str(k), keys, n=1)
+                hint = f" (did you mean {near[0]!r}?)" if near else f" (keys here: {', '.join(keys)})"
+                raise CalibrationFileError(path, f"{field}.{k}" if field else str(k), "unknown key" + hint)
     return v
+
+
+_TOP_KEYS = ("format", "version", "created", "skeleton", "dimensions", "placement", "devices", "warnings")
+_SKELETON_KEYS = ("joints", "offsets")
+_PLACEMENT_KEYS = ("root", "yaw_deg")
+_DEVICE_KEYS = ("serial", "class", "joint", "translation", "rotation", "pivot")
 
 
 def load_calibration(path: str | Path) -> Calibration:
@@ -170,6 +187,12 @@ def load_calibration(path: str | Path) -> Calibration:
         raise CalibrationFileError(path, None, f"cannot read ({e.strerror or e})") from None
     except UnicodeDecodeError as e:
         raise CalibrationFileError(path, None, f"not UTF-8 text (byte {e.start}): not a calibration file") from None
+    return parse_calibration(text, path)
+
+
+def parse_calibration(text: str, path: str | Path) -> Calibration:
+    """A calibration file's text -> :class:`calibration.apply.Calibration`, validated (errors name ``path``)."""
+    path = Path(path)
     try:
         doc = load_yaml(text, allow_aliases=False)  # we never write aliases: one is a hand edit or a bomb
     except yaml.YAMLError as e:
@@ -178,6 +201,7 @@ def load_calibration(path: str | Path) -> Calibration:
         raise CalibrationFileError(path, where, what) from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise CalibrationFileError(path, "format", f"not a calibration file (expected format: {FORMAT})")
+    _table(path, None, doc, _TOP_KEYS)
     v = doc.get("version")
     if isinstance(v, bool) or not isinstance(v, int):
         raise CalibrationFileError(path, "version", f"must be an integer, found {v!r}")
@@ -185,14 +209,14 @@ def load_calibration(path: str | Path) -> Calibration:
         raise CalibrationFileError(
             path, "version", f"version {v} is not supported (this daemon reads version {VERSION}): calibrate again"
         )
-    sk = _table(path, "skeleton", doc.get("skeleton"))
+    sk = _table(path, "skeleton", doc.get("skeleton"), _SKELETON_KEYS)
     joints = sk.get("joints")
     if not isinstance(joints, list) or joints != list(JOINT_NAMES):
         raise CalibrationFileError(
             path, "skeleton.joints",
             "made for another skeleton (joint names differ from this daemon's canonical skeleton): calibrate again",
         )
-    offs = _table(path, "skeleton.offsets", sk.get("offsets"))
+    offs = _table(path, "skeleton.offsets", sk.get("offsets"), tuple(JOINT_NAMES))
     offsets = np.zeros((len(JOINT_NAMES), 3))
     for j, n in enumerate(JOINT_NAMES):
         if n not in offs:
@@ -212,7 +236,7 @@ def load_calibration(path: str | Path) -> Calibration:
             raise CalibrationFileError(path, f"dimensions.{k}", f"must be a positive length or scale (at most 5), "
                                                                  f"found {x!r}")
         dims[str(k)] = float(x)
-    pl = _table(path, "placement", doc.get("placement", {"root": [0, 0, 0], "yaw_deg": 0}))
+    pl = _table(path, "placement", doc.get("placement", {"root": [0, 0, 0], "yaw_deg": 0}), _PLACEMENT_KEYS)
     root = _numbers(path, "placement.root", pl.get("root", [0, 0, 0]), 3)
     if np.abs(root).max() > 1000.0:
         raise CalibrationFileError(path, "placement.root", "more than 1 km from the tracking origin")
@@ -229,7 +253,7 @@ def load_calibration(path: str | Path) -> Calibration:
         if name not in CALIBRATION_ORDER:
             raise CalibrationFileError(path, f, f"unknown role (roles: {', '.join(CALIBRATION_ORDER)})")
         role = Role(name)
-        d = _table(path, f, d)
+        d = _table(path, f, d, _DEVICE_KEYS)
         serial = d.get("serial")
         if not isinstance(serial, str) or not serial:
             raise CalibrationFileError(path, f"{f}.serial", f"must be a non-empty string, found {serial!r}")

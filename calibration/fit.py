@@ -57,6 +57,9 @@ ANKLE_HEIGHT = 0.117
 # Proportions: prior spread (relative) and hard bounds of the arm and leg scales relative to the torso's.
 PROPORTION_SIGMA = 0.02
 PROPORTION_BOUNDS = (0.85, 1.15)
+HEIGHT_RANGE_M = (1.0, 2.5)  # --height: a person's stature
+ARM_SPAN_RANGE_M = (0.9, 2.7)  # --arm-span, fingertip to fingertip
+SCALE_RANGE = (0.5, 2.0)  # of the avatar's bones: about 1.0-3.2 m tall; outside it the devices are misassigned
 FLOOR_SIGMA_M = 0.01
 HMD_YAW_SIGMA_DEG = 2.0
 FLAG_SIGMA_M = 1e-4  # --height / --arm-span: as good as exact
@@ -328,20 +331,26 @@ def solve(devices: dict[str, DevicePose], overrides: dict[str, str] | None = Non
 
     ``force`` turns failed T-pose checks into warnings."""
     roles, warnings = assign_roles(devices, overrides)
-    if height is not None and not 1.0 <= height <= 2.5:
-        raise CalibrationError(f"--height {height} m is outside 1.0..2.5 m")
-    if arm_span is not None and not 0.9 <= arm_span <= 2.7:
-        raise CalibrationError(f"--arm-span {arm_span} m is outside 0.9..2.7 m")
+    if height is not None and not HEIGHT_RANGE_M[0] <= height <= HEIGHT_RANGE_M[1]:
+        raise CalibrationError(f"--height {height} m is outside {HEIGHT_RANGE_M[0]:g}..{HEIGHT_RANGE_M[1]:g} m")
+    if arm_span is not None and not ARM_SPAN_RANGE_M[0] <= arm_span <= ARM_SPAN_RANGE_M[1]:
+        raise CalibrationError(f"--arm-span {arm_span} m is outside {ARM_SPAN_RANGE_M[0]:g}..{ARM_SPAN_RANGE_M[1]:g} m")
     yaw_hmd = facing_of_hmd(roles[Role.HEAD])
     problems = check_tpose(roles, yaw_hmd)
     if problems:
-        if not force:
-            raise CalibrationError("not a T-pose: " + "; ".join(problems) + " (or --force)")
+        if not force:  # (which trackers were left out may be why: say so)
+            extra = [w for w in warnings if "trackers: using" in w]
+            raise CalibrationError("not a T-pose: " + "; ".join(problems + extra) + " (or --force)")
         warnings.extend(f"not a T-pose: {p}" for p in problems)
     pivots, w = fit_pivots(roles, pivot_frames)
     warnings.extend(w)
     root, yaw, s, a, l, w = fit_body(roles, height=height, arm_span=arm_span, pivots=pivots)
     warnings.extend(w)
+    if not all(SCALE_RANGE[0] <= x <= SCALE_RANGE[1] for x in (s, a, l)):  # (--force or not: no such body)
+        raise CalibrationError(
+            f"the devices do not make a standing body (scales: torso {s:.2f}, arms {a:.2f}, legs {l:.2f} of "
+            f"the avatar's; {SCALE_RANGE[0]:g}..{SCALE_RANGE[1]:g} would be a person): check which device is "
+            f"which (--roles) and stand in a T-pose")
     skeleton = Skeleton(offsets=scaled_offsets(s, a, l))
     qy = quat.from_yaw(np.array(yaw))
     J = len(skeleton.names)

@@ -156,15 +156,19 @@ def assign_roles(devices: dict[str, DevicePose], overrides: dict[str, str] | Non
         missing = [r for r in need if r not in roles]
         if missing:
             raise _missing(missing, f"controllers seen: {len(ctrls)}")
-        for r in need:
-            d = roles[r]
-            sgn = 1.0 if r == Role.LEFT_HAND else -1.0
-            if d.openvr_role == r and sgn * side(d) < -0.15:
-                raise CalibrationError(
-                    f"not a T-pose: the {device_text(r)} ({d.serial}) is on your "
-                    f"{'right' if r == Role.LEFT_HAND else 'left'} side: arms crossed, or controllers swapped "
-                    f"between hands (swap them, or pass --roles)"
-                )
+    for r in _HANDS:  # however the hand got its device: a hand on the other side makes a body inside out
+        d = roles[r]
+        sgn = 1.0 if r == Role.LEFT_HAND else -1.0
+        if sgn * side(d) < -0.15:
+            other = "right" if r == Role.LEFT_HAND else "left"
+            if d.serial in overrides:
+                why = f"--roles makes {d.serial} the {device_text(r)}, but it is on your {other} side: check --roles"
+            elif d.openvr_role == r:
+                why = (f"the {device_text(r)} ({d.serial}) is on your {other} side: arms crossed, or controllers "
+                       f"swapped between hands (swap them, or pass --roles)")
+            else:
+                why = f"both controllers are on your {other} side: hold your arms straight out to the sides"
+            raise CalibrationError(f"not a T-pose: {why}")
     for d in list(free):
         if any(d is v for v in roles.values()):
             free.remove(d)
@@ -189,9 +193,19 @@ def assign_roles(devices: dict[str, DevicePose], overrides: dict[str, str] | Non
         if not missing:
             missing = ([Role.HIPS] if need_hips else []) + need_feet
         raise _missing(missing, f"found {len(trackers)} of {n_need} trackers: {_fmt_devices(have)}")
+    h = max(hmd.position[1], 0.5)
+
+    def off_axis(d: DevicePose) -> float:  # horizontal distance from the headset's vertical line
+        return float(np.linalg.norm((d.position - hmd.position)[[0, 2]]))
+
+    # The feet: the lowest trackers, of those on the floor (below 0.3 h) the ones nearest the
+    # body, so that a spare tracker lying in the room is not taken for a foot.
     trackers.sort(key=lambda d: d.position[1])
-    feet = trackers[: len(need_feet)]
-    rest = trackers[len(need_feet):]
+    floor = sorted((d for d in trackers if d.position[1] < 0.3 * h), key=off_axis)
+    feet = floor[: len(need_feet)]
+    if len(feet) < len(need_feet):  # (too few on the floor: the lowest; the T-pose check says what is wrong)
+        feet += [d for d in trackers if d not in feet][: len(need_feet) - len(feet)]
+    rest = [d for d in trackers if d not in feet]
     if len(feet) == 2:
         a, b = sorted(feet, key=side, reverse=True)
         roles[Role.LEFT_FOOT], roles[Role.RIGHT_FOOT] = a, b
@@ -199,11 +213,18 @@ def assign_roles(devices: dict[str, DevicePose], overrides: dict[str, str] | Non
         roles[need_feet[0]] = feet[0]
     if need_hips:
         if len(rest) > 1:
-            # The pelvis: the one nearest the HMD's vertical line.
-            rest.sort(key=lambda d: np.linalg.norm((d.position - hmd.position)[[0, 2]]))
+            # The pelvis: the one nearest the HMD's vertical line, of those at a pelvis's height
+            # (0.35..0.75 h: not a chest or a knee tracker).
+            rest.sort(key=lambda d: (not 0.35 * h < d.position[1] < 0.75 * h, off_axis(d)))
             warnings.append(
                 f"{len(trackers)} trackers: using {rest[0].serial} as the pelvis, ignoring "
                 + ", ".join(d.serial for d in rest[1:])
             )
         roles[Role.HIPS] = rest[0]
+    for r in CALIBRATION_ORDER:  # the daemon finds each role's device by its serial, every frame
+        d = roles[r]
+        if not d.serial:
+            raise CalibrationError(f"the {device_text(r)} (device {d.index}, {d.device_class}) reports no serial "
+                                   f"number: the daemon could not find it again (check its driver, or the log's "
+                                   f"'serial')")
     return {r: roles[r] for r in CALIBRATION_ORDER}, warnings

@@ -14,6 +14,12 @@ from calibration.roles import left_axis
 from tracker_daemon.tracking.sensors import Role
 
 CROUCH_RATIO = 1.15  # pelvis-to-feet over headset-to-pelvis below this: knees bent
+# The hands seen from the headset, in degrees ahead of the side axis (a T-pose: about -8 each, the eyes
+# being ahead of the shoulders): both ahead by more than ARMS_FORWARD_DEG on average, the arms are held
+# forward; one ahead and one behind by more than HEAD_TURN_DEG each, the head is turned away from them.
+# Either shifts the fitted body by tens of centimetres (arms 45 degrees forward: the pelvis offset 20 cm).
+ARMS_FORWARD_DEG = 20.0
+HEAD_TURN_DEG = 15.0
 
 
 def check_tpose(roles: dict[Role, DevicePose], yaw: float) -> list[str]:
@@ -25,11 +31,14 @@ def check_tpose(roles: dict[Role, DevicePose], yaw: float) -> list[str]:
         problems.append(f"the headset is {h:.2f} m above the floor: stand up (or check SteamVR's floor height)")
         return problems
     left = left_axis(yaw)
+    ahead = np.array([-left[2], 0.0, left[0]])  # the facing direction: the left axis turned 90 degrees right
     shoulder_y = h * 0.87  # eye height ~0.94 H, shoulders ~0.82 H
+    forward = {}
     for r in (Role.LEFT_HAND, Role.RIGHT_HAND):
         p = roles[r].position
         d = p - hmd
         out = abs(float(np.dot(d, left)))
+        forward[r] = float(np.degrees(np.arctan2(float(np.dot(d, ahead)), max(out, 1e-6))))
         horiz = float(np.linalg.norm(d[[0, 2]]))
         elev = np.degrees(np.arctan2(p[1] - shoulder_y, max(horiz, 1e-6)))
         word = "left" if r == Role.LEFT_HAND else "right"
@@ -40,6 +49,14 @@ def check_tpose(roles: dict[Role, DevicePose], yaw: float) -> list[str]:
             )
         elif out < 0.25 * h:
             problems.append(f"{word} hand is only {out:.2f} m to the side: stretch both arms out sideways")
+    if not problems:
+        both = 0.5 * (forward[Role.LEFT_HAND] + forward[Role.RIGHT_HAND])
+        turn = 0.5 * (forward[Role.LEFT_HAND] - forward[Role.RIGHT_HAND])  # > 0: the head looks left of them
+        if both > ARMS_FORWARD_DEG:
+            problems.append(f"arms held {both:.0f} degrees forward: hold them straight out to the sides")
+        elif abs(turn) > HEAD_TURN_DEG:
+            problems.append(f"head turned about {abs(turn):.0f} degrees to the {'left' if turn > 0 else 'right'} "
+                            f"of your arms: look straight ahead")
     lf, rf = roles[Role.LEFT_FOOT].position, roles[Role.RIGHT_FOOT].position
     sep = float(np.dot(lf - rf, left))
     if sep < -0.02:

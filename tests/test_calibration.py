@@ -353,6 +353,77 @@ def test_not_a_tpose(frames0, synth_logs):
     assert any("feet" in w for w in res.warnings)
 
 
+def _turn_yaw(serial, deg):
+    """The device's rotation turned ``deg`` about the vertical (its position kept)."""
+    c, s_ = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    turn = np.array([[c, 0.0, s_], [0.0, 1.0, 0.0], [-s_, 0.0, c]])
+
+    def fn(d):
+        if d.serial == serial:
+            m = np.array(d.matrix)
+            m[:, :3] = turn @ m[:, :3]
+            d.matrix = m
+        return d
+    return fn
+
+
+def _with_extra_tracker(frames, like: str, serial: str, dp: np.ndarray):
+    """frames with one more tracker: a copy of ``like`` moved by dp, under its own serial and index."""
+    out = []
+    for f in frames:
+        g = copy.deepcopy(f)
+        src = next(d for d in g.devices if d.serial == like)
+        extra = copy.deepcopy(src)
+        extra.serial, extra.index, extra.role = serial, 1 + max(d.index for d in g.devices), None
+        extra.matrix = np.array(src.matrix)
+        extra.matrix[:, 3] += dp
+        g.devices.append(extra)
+        out.append(g)
+    return out
+
+
+def test_misassigned_or_misplaced_devices_are_refused_or_found(frames0, synth_logs):
+    """Each of these once calibrated with exit 0 into a wrong body (an upside-down one, the pelvis 20 cm
+    off, a chest tracker taken for the pelvis) or into a file the daemon then refused to load."""
+    frames = frames0[:150]
+    res = calibrate(frames)
+    left = quat.rotate(quat.from_yaw(np.array(res.yaw)), np.array([1.0, 0, 0]))
+    ahead = quat.rotate(quat.from_yaw(np.array(res.yaw)), np.array([0, 0, 1.0]))
+    lh, rh = res.roles["LeftHand"].serial, res.roles["RightHand"].serial
+    # --roles naming the right controller the left hand: its side says otherwise (this made scale -0.56).
+    with pytest.raises(CalibrationError, match=f"not a T-pose: --roles makes {rh} the left-hand controller, but it "
+                                               f"is on your right side: check --roles"):
+        calibrate(frames, overrides={rh: "LeftHand"})
+    # Both arms held forward, 0.6 m ahead of a T-pose (about 35 degrees).
+    with pytest.raises(CalibrationError, match=r"not a T-pose: arms held \d\d degrees forward"):
+        calibrate(edit(frames, lambda d: _move(lh, 0.6 * ahead)(_move(rh, 0.6 * ahead)(d))))
+    # The head turned 30 degrees to the left of the arms (the facing comes from the headset).
+    with pytest.raises(CalibrationError, match=r"not a T-pose: head turned about \d\d degrees to the left"):
+        calibrate(edit(frames, _turn_yaw(res.roles["Head"].serial, 30.0)))
+    # A device without a serial number: the daemon could not find it again.
+    hips = res.roles["Hips"].serial
+
+    def no_serial(d):
+        if d.serial == hips:
+            d.serial = ""
+        return d
+    with pytest.raises(CalibrationError, match=r"the pelvis tracker \(device \d+, GenericTracker\) reports no serial"):
+        calibrate(edit(frames, no_serial))
+    # A chest tracker, knee trackers, a spare tracker on the floor 2 m away: the six roles as without them.
+    hmd = res.roles["Head"].position
+    chest = _with_extra_tracker(frames, hips, "LHR-CHEST", np.array([0.0, 0.35, 0.0]))
+    knees = _with_extra_tracker(_with_extra_tracker(frames, res.roles["LeftFoot"].serial, "LHR-KNEE-L",
+                                                    np.array([0.0, 0.4, 0.05])),
+                                res.roles["RightFoot"].serial, "LHR-KNEE-R", np.array([0.0, 0.4, 0.05]))
+    spare = _with_extra_tracker(frames, res.roles["LeftFoot"].serial, "LHR-SPARE",
+                                2.0 * left + np.array([0.0, -0.05, 0.0]))
+    for extra, names in ((chest, "LHR-CHEST"), (knees, "LHR-KNEE-L, LHR-KNEE-R"), (spare, "LHR-SPARE")):
+        got = calibrate(extra)
+        assert {r: d.serial for r, d in got.roles.items()} == {r: d.serial for r, d in res.roles.items()}, names
+        assert any("ignoring" in w for w in got.warnings), got.warnings
+    assert hmd[1] > 1.0  # (the chest tracker sat at a chest's height: 0.35 m above the pelvis)
+
+
 def test_user_moved(tmp_path, walk_file):
     p = tmp_path / "moved.jsonl"
     synth(walk_file, p, seed=1, trigger_s=4.5, pivot_s=0, losses=False)  # the press comes in the middle of the walk
@@ -440,6 +511,13 @@ def test_bad_calibration_files(synth_logs, tmp_path):
     cases.append((d, r"devices\.RightHand\.pivot: must be a mapping, found str"))
     d = copy.deepcopy(doc); d["dimensions"]["height"] = -1
     cases.append((d, r"dimensions\.height: must be a positive length or scale \(at most 5\), found -1"))
+    # A misspelt key once read as its default (the root at the origin, the hips at height 0).
+    d = copy.deepcopy(doc); d["placment"] = d.pop("placement")
+    cases.append((d, r"placment: unknown key \(did you mean 'placement'\?\)"))
+    d = copy.deepcopy(doc); d["placement"]["yaw"] = d["placement"].pop("yaw_deg")
+    cases.append((d, r"placement\.yaw: unknown key \(did you mean 'yaw_deg'\?\)"))
+    d = copy.deepcopy(doc); d["devices"]["Head"]["offset"] = [0, 0, 0]
+    cases.append((d, r"devices\.Head\.offset: unknown key"))
     for i, (d, msg) in enumerate(cases):
         p = _write_doc(tmp_path / ("v2.yaml" if i == 0 else f"bad{i}.yaml"), d)
         with pytest.raises(CalibrationFileError, match=msg) as e:
@@ -456,6 +534,15 @@ def test_bad_calibration_files(synth_logs, tmp_path):
         load_calibration(tmp_path / "broken.yaml")
     with pytest.raises(CalibrationFileError, match="no calibration file.*sparseposer-daemon calibrate"):
         load_calibration(tmp_path / "none.yaml")
+    # A calibration the loader would refuse is not written: the old file stays.
+    bad = copy.deepcopy(cal)
+    bad.dimensions["scale_torso"] = -0.55
+    with pytest.raises(CalibrationFileError, match=r"good.yaml: dimensions.scale_torso: must be a positive length"):
+        write_calibration(bad, good)
+    before = good.read_text()
+    with pytest.raises(CalibrationFileError):
+        write_calibration(bad, good)
+    assert good.read_text() == before and load_calibration(good).dimensions["scale_torso"] > 0
 
 
 def _cli(*argv: str) -> int:
@@ -526,7 +613,8 @@ def test_cli_rejects_bad_numbers_in_one_line(synth_logs, tmp_path, capsys):
     out = tmp_path / "cal.yaml"
     cases = [("--window", "-1", "must be > 0 seconds"), ("--window", "nan", "must be > 0 seconds"),
              ("--timeout", "0", "must be > 0 seconds"), ("--pivot", "-2", "must be >= 0 seconds"),
-             ("--countdown", "soon", "not a number of seconds"), ("--height", "nan", "must be a positive length in metres")]
+             ("--countdown", "soon", "not a number of seconds"), ("--height", "nan", "must be a length of 1 to 2.5 m"),
+             ("--height", "175", "must be a length of 1 to 2.5 m"), ("--arm-span", "0.5", "must be a length of 0.9 to 2.7 m")]
     for flag, value, msg in cases:
         with pytest.raises(SystemExit) as e:
             _cli("--log", str(synth_logs[0][0]), "--out", str(out), flag, value)

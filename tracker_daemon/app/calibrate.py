@@ -14,7 +14,8 @@ import sys
 from pathlib import Path
 
 from calibration.errors import CalibrationError
-from calibration.file import default_calibration_path, write_calibration
+from calibration.file import CalibrationFileError, default_calibration_path, write_calibration
+from calibration.fit import ARM_SPAN_RANGE_M, HEIGHT_RANGE_M
 from calibration.roles import parse_roles
 from calibration.session import CalibrationSession, SessionConfig, format_report
 from tracker_daemon.app.errors import UserError
@@ -40,14 +41,17 @@ def _seconds(minimum: float, strict: bool):
     return parse
 
 
-def _metres(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a length in metres: {text!r}") from None
-    if not math.isfinite(v) or v <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive length in metres, found {text}")
-    return v
+def _metres(lo: float, hi: float):
+    """An argparse type: a length in metres within lo..hi (said before the T-pose, not after it)."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a length in metres: {text!r}") from None
+        if not math.isfinite(v) or not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"must be a length of {lo:g} to {hi:g} m, found {text}")
+        return v
+    return parse
 
 
 def add_calibrate_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -66,9 +70,9 @@ def add_calibrate_parser(subparsers: argparse._SubParsersAction) -> argparse.Arg
                    help=f"calibration file to write (default: {default_calibration_path()})")
     p.add_argument("--countdown", type=_seconds(0.0, strict=False), default=None, metavar="N",
                    help="calibrate N seconds after start instead of waiting for a trigger press")
-    p.add_argument("--height", type=_metres, default=None, metavar="M",
+    p.add_argument("--height", type=_metres(*HEIGHT_RANGE_M), default=None, metavar="M",
                    help="your height in metres (overrides the one measured from the headset)")
-    p.add_argument("--arm-span", type=_metres, default=None, metavar="M",
+    p.add_argument("--arm-span", type=_metres(*ARM_SPAN_RANGE_M), default=None, metavar="M",
                    help="your arm span, fingertip to fingertip, in metres (overrides the measured one)")
     p.add_argument("--roles", default=None, metavar="SERIAL=ROLE,...",
                    help="assign roles by device serial: Head, LeftHand, RightHand, Hips, LeftFoot, RightFoot")
@@ -137,6 +141,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
         say(line)
     try:
         write_calibration(res.to_calibration(), out)
+    except CalibrationFileError as e:  # a body the daemon would refuse to load: keep the old file
+        raise CalibrationError(f"the calibration came out unusable ({e}); {out} was not changed") from None
     except OSError as e:
         raise UserError(f"cannot write {out} ({e.strerror or e})") from e
     say(f"wrote {out}")
