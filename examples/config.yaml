@@ -24,11 +24,13 @@ engine: onnx
 # Inference threads (one keeps the tick p99 low on small machines).
 threads: 1
 
-# Ticks per second (SteamVR devices are polled, the body is streamed, at this rate).
+# Ticks per second (SteamVR devices are polled, the body is streamed, at this rate). The onnx engine runs
+# only at its model's frame rate (60 for the shipped model; anything else is refused); --engine ik takes any.
 rate_hz: 60
 
-# Tracking loss: a device that loses tracking holds its last pose for hold_s seconds (the model was
-# trained on frozen sensors), then the daemon says so once and keeps the avatar stable:
+# Tracking loss: a short gap is bridged (the device's last motion carried on for 0.1 s, then riding with the
+# body under follow, frozen in place under hold and freeze); after hold_s seconds the device counts as lost (the model
+# was trained on sensors frozen for up to half a second): the daemon says so once and keeps the avatar stable:
 #   follow - the lost device's joint rides along with the body (default)
 #   hold   - it stays where it was in the room
 #   freeze - the whole avatar freezes until the device is back

@@ -25,7 +25,7 @@ import numpy as np
 from model import eval_logs, metrics
 from model.data import DEFAULT_DATA, FPS, list_bvh_files
 from model.report import format_table, write_report
-from model.split import DEFAULT_VAL_STYLES, SPLITS, make_split, parse_styles, style_of
+from model.split import DEFAULT_VAL_STYLES, SPLITS, make_split, parse_styles, split_hash, style_of
 from tracker_daemon.engines import analytic_ik
 from tracker_daemon.engines.onnx_engine import OnnxPoseEngine
 from tracker_daemon.engines.reach import ReachStep
@@ -53,20 +53,47 @@ def default_files(split: str = "random", styles: tuple[str, ...] = DEFAULT_VAL_S
 
 
 def model_split(model_path: str | Path) -> tuple[str, tuple[str, ...]]:
-    """The split a model was trained on (kind, held-out styles), from its checkpoint's config;
-    a checkpoint older than the split option was trained on the random split. A model
-    without a checkpoint (ONNX only) gets today's default, the style-held-out split."""
+    """The split a model was trained on (kind, held-out styles): :func:`model_training`'s first two."""
+    kind, styles, _ = model_training(model_path)
+    return kind, styles
+
+
+def model_training(model_path: str | Path) -> tuple[str, tuple[str, ...], str]:
+    """What a model was trained on: its split (kind, held-out styles) and the hash of its training files
+    (``model.split.split_hash``; "" when unknown), from its checkpoint, else from its ONNX file's metadata
+    (the config and ``training_split_hash`` the export wrote). A checkpoint older than the split option was
+    trained on the random split; a model with neither gets today's default, the style-held-out split."""
     from model.config import ModelConfig  # no torch
 
     p = Path(model_path)
     ckpt = p if p.suffix in (".pt", ".pth") else next(iter(sorted(p.glob("*.pt"))), None) if p.is_dir() else None
     if ckpt is None or not ckpt.exists():
+        onnx = _onnx_file(p) if p.exists() else None
         cfg = ModelConfig()
-        return cfg.split, tuple(cfg.val_styles)
+        if onnx is None:
+            return cfg.split, tuple(cfg.val_styles), ""
+        meta = _onnx_metadata(onnx)
+        own = meta.config or {}
+        # (an export's config is the checkpoint's: a config without "split" is a model of the random split)
+        kind = str(own.get("split", "random")) if own else cfg.split
+        styles = tuple(own.get("val_styles", cfg.val_styles)) if own else tuple(cfg.val_styles)
+        return kind, styles, meta.training_split_hash
     from model.checkpoint import load_checkpoint  # torch enters here only
 
-    cfg = load_checkpoint(ckpt).config
-    return cfg.split, tuple(cfg.val_styles)
+    c = load_checkpoint(ckpt)
+    return c.config.split, tuple(c.config.val_styles), c.split_hash
+
+
+def _onnx_metadata(path: Path):
+    """An ONNX export's metadata (``tracker_daemon.engines.metadata.ModelMetadata``), without building its engine."""
+    import onnxruntime as ort
+
+    from tracker_daemon.engines.metadata import ModelMetadata
+
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    return ModelMetadata.from_props(dict(session.get_modelmeta().custom_metadata_map), path.name)
 
 
 def pick_files(files: list[Path], max_files: int | None) -> list[Path]:
@@ -351,17 +378,22 @@ def _eval_files(args) -> tuple[list[Path], str]:
         if args.val_styles:
             raise ValueError("--val-styles needs --split style")
         return list_bvh_files(args.data), ""
-    kind, styles = (args.split, None) if args.split else model_split(args.model)
+    own_kind, own_styles, own_hash = model_training(args.model)
+    kind, styles = (args.split, None) if args.split else (own_kind, own_styles)
     if args.val_styles:
         if kind != "style":
             raise ValueError("--val-styles needs --split style")
         styles = parse_styles(args.val_styles)
     elif styles is None or not styles:
-        own_kind, own_styles = model_split(args.model)
         styles = own_styles if own_kind == "style" and own_styles else DEFAULT_VAL_STYLES
     split = make_split(list_bvh_files(args.data or DEFAULT_DATA), kind, styles)
     if kind == "style" and split.missing:
         log.warning("held-out styles with no file in the data: %s", ", ".join(split.missing))
+    learned = any(n.strip() not in ("", "ik") for n in args.method.split(","))
+    if learned and own_hash and split_hash(split.train) != own_hash:  # its numbers would not be held out
+        log.warning("%s was trained on other files than this split's training part (split %s, these give %s): "
+                    "some of these validation files may be in its training data; pass the split it was trained "
+                    "on (--split, --val-styles, --data)", args.model, own_hash, split_hash(split.train))
     return split.val, "validation of the " + split.describe()
 
 

@@ -116,3 +116,23 @@ def test_config_paths_relative_to_the_file_and_cli_overrides(tmp_path):
     for key, bad in (("duration_s", float("nan")), ("hold_s", float("nan")), ("hold_s", -1.0), ("duration_s", 0.0)):
         with pytest.raises(ConfigError, match=rf"{key}: must be"):
             apply_overrides(cfg, **{key: bad})
+
+
+def test_a_flag_for_one_kind_of_output_overrides_each_such_output_and_says_when_there_is_none(tmp_path, caplog):
+    """``--avatar`` once lost to an output's own ``avatar:`` in the file (the command line overrides the file),
+    and ``--trackers`` with no VRChat output was dropped without a word."""
+    from tracker_daemon.app.cli import build_parser
+    from tracker_daemon.app.options import config_from_args
+
+    f = tmp_path / "cfg.yaml"
+    f.write_text("outputs:\n  - {kind: vmc, avatar: mine.vrm}\n  - {kind: vmc, port: 39540}\n")
+    args = build_parser().parse_args(["run", "--config", str(f), "--avatar", "other.vrm", "--bone-positions", "hips"])
+    cfg = config_from_args(args)
+    assert [o.options.get("avatar") for o in cfg.outputs] == ["other.vrm", "other.vrm"]
+    assert [o.options.get("bone_positions") for o in cfg.outputs] == ["hips", "hips"]
+    assert config_from_args(build_parser().parse_args(["run", "--config", str(f)])).outputs[0].options["avatar"] \
+        == str(tmp_path / "mine.vrm")  # (without the flag, the file's, relative to it)
+    caplog.set_level("WARNING", logger="tracker_daemon.app.options")
+    config_from_args(build_parser().parse_args(["run", "--config", str(f), "--trackers", "hip,left_foot"]))
+    assert "--trackers applies to vrchat outputs, and there is none (outputs: vmc, vmc): ignored" in caplog.text
+

@@ -157,6 +157,23 @@ def test_cli_evaluates_a_splits_validation_by_style(bundled_data_dir, tmp_path, 
     assert eval_main(["--method", "ik", "--data", str(bundled_data_dir), "--split", "style", "--val-styles", "old"]) == 2
 
 
+def test_an_export_knows_its_split_and_another_split_is_said_to_overlap_its_training(bundled_data_dir, caplog):
+    """An ONNX-only model once got today's default split, and any model's training files were never compared with
+    the split evaluated: a model could be scored on its own training files without a word."""
+    from model.evaluate import model_training
+    from tracker_daemon.paths import DEFAULT_MODEL_DIR
+
+    kind, styles, shash = model_training(DEFAULT_MODEL_DIR)  # the checkpoint
+    assert kind == "style" and len(shash) == 16
+    assert model_training(DEFAULT_MODEL_DIR / "sparseposer.onnx") == (kind, styles, shash)  # its export alone
+    caplog.set_level("WARNING", logger="model.evaluate")
+    args = ["--data", str(bundled_data_dir), "--split", "style", "--val-styles", "dataset-2_active", "--max-files", "1"]
+    assert eval_main(["--method", "ik", *args]) == 0
+    assert "was trained on other files" not in caplog.text  # (the IK baseline was trained on nothing)
+    assert eval_main(["--method", "learned", *args]) == 0
+    assert f"was trained on other files than this split's training part (split {shash}" in caplog.text
+
+
 def test_the_reach_method_is_the_learned_one_with_its_end_effectors_on_the_input(walk_file, tmp_path):
     """``--method reach``: what the daemon streams on mocap input (the shipped model, then the reach step):
     the end effectors land on the sparse input's joints; the paper's ``learned`` leaves them near."""

@@ -4,6 +4,7 @@ the parsed flags into a validated :class:`~tracker_daemon.app.config.DaemonConfi
 from __future__ import annotations
 
 import argparse
+import logging
 from typing import Any
 
 from tracker_daemon.app.config import (
@@ -19,6 +20,8 @@ from tracker_daemon.app.config import (
 )
 from tracker_daemon.app.errors import UserError
 from tracker_daemon.files.atomic import check_output_path
+
+log = logging.getLogger(__name__)
 
 
 def add_session_arguments(p: argparse.ArgumentParser, demo: bool = False) -> None:
@@ -111,17 +114,21 @@ def config_from_args(args: argparse.Namespace, **forced: Any) -> DaemonConfig:
             o.host = host if host is not None else o.host
             o.port = port if port is not None else o.port
         cfg.validate(f"--{kind}-host/--{kind}-port")
-    if getattr(args, "trackers", None):
-        for o in cfg.outputs:
-            if o.kind == "vrchat":
-                o.options["trackers"] = args.trackers
-        cfg.validate("--trackers")
-    for flag, key in (("bone_positions", "bone_positions"), ("upper_chest", "upper_chest")):
+    # Flags for one kind of output set it on every output of that kind (over the file's own setting:
+    # the command line overrides the file); with no such output they do nothing, and say so.
+    for flag, key, kind in (("trackers", "trackers", "vrchat"), ("avatar", "avatar", "vmc"),
+                            ("bone_positions", "bone_positions", "vmc"), ("upper_chest", "upper_chest", "vmc")):
         value = getattr(args, flag, None)
-        if value is not None:
-            for o in cfg.outputs:
-                if o.kind == "vmc":
-                    o.options[key] = value
+        if value is None or value == "":
+            continue
+        outs = [o for o in cfg.outputs if o.kind == kind]
+        for o in outs:
+            o.options[key] = value
+        if not outs:
+            log.warning("--%s applies to %s outputs, and there is none (outputs: %s): ignored", flag.replace("_", "-"),
+                        kind, ", ".join(o.kind for o in cfg.outputs) or "none")
+    if getattr(args, "trackers", None):
+        cfg.validate("--trackers")
     for value, what in ((cfg.stats_json, "stats_json (--stats-json)"), (cfg.bvh_out, "bvh_out (--bvh-out)")):
         problem = check_output_path(value, what) if value else None
         if problem:  # found now, not after the session

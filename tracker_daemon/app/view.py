@@ -17,7 +17,8 @@ def add_view_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
         "view", help="like run, and draw the body and the devices live in a browser (127.0.0.1:8080)",
         description="Full-body tracking as `run` does it, with a live 3D view of the reconstructed body, the six "
                     "devices and their tracking states on http://127.0.0.1:8080 (needs the [view] extra). "
-                    "Without a headset: view --log examples/varied.jsonl.gz --loop.",
+                    "Without a headset: calibrate --log examples/varied.jsonl.gz --out cal.yaml, then "
+                    "view --log examples/varied.jsonl.gz --calibration cal.yaml --loop.",
     )
     add_session_arguments(p)
     return p
