@@ -9,7 +9,10 @@ holds numpy arrays):
      "opt_generator": state_dict | None, "opt_ik": state_dict | None,
      "step": int, "elapsed_s": float (training time so far),
      "norm_stats": {q_mean (J,8), q_std, d_mean (3,), d_std, s_mean (J,3), s_std},
-     "split_hash": str, "n_train_files": int, "n_val_files": int}
+     "split_hash": str, "n_train_files": int, "n_val_files": int,
+     "max_steps": int | None, "time_budget_s": float | None (the run's totals: a resume keeps its schedule),
+     "rng": {"sampler": numpy bit-generator state, "torch": CPU generator state} (as of the last step's batch),
+     "init_from", "init_step", "init_elapsed_s", "init_split_hash" (a fine-tuning run's source)}
 """
 from __future__ import annotations
 

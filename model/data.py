@@ -64,22 +64,27 @@ WINDOW = 64
 
 
 def list_bvh_files(paths: str | Path | list[str | Path]) -> list[Path]:
-    """BVH files (``.bvh``, ``.bvh.gz``) under directories, or matching globs, sorted."""
+    """BVH files (``.bvh``, ``.bvh.gz``, any case) under directories, or matching globs, sorted."""
     if isinstance(paths, (str, Path)):
         paths = [paths]
     out: set[Path] = set()
     for p in paths:
         p = Path(p)
         if p.is_dir():
-            out.update(x for x in p.rglob("*") if x.name.endswith((".bvh", ".bvh.gz")))
+            out.update(x for x in p.rglob("*") if _is_bvh(x))
         elif p.is_file():
             out.add(p)
         else:
             hits = [Path(h) for h in glob.glob(str(p), recursive=True)]
             if not hits:
                 raise FileNotFoundError(f"{p}: no BVH files there")
-            out.update(h for h in hits if h.name.endswith((".bvh", ".bvh.gz")))
+            out.update(h for h in hits if _is_bvh(h))
     return sorted(out, key=lambda x: (x.name, str(x)))
+
+
+def _is_bvh(p: Path) -> bool:
+    # Windows exporters write TAKE.BVH; the reader tells gzip by its magic bytes, not the name.
+    return p.name.lower().endswith((".bvh", ".bvh.gz"))
 
 
 # --------------------------------------------------------------------------- loading + cache

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import io
 import logging
 import sys
 import time
@@ -27,6 +28,30 @@ def append_log(path: Path, row: dict) -> None:
         if new:
             w.writeheader()
         w.writerow({k: row.get(k, "") for k in fields})
+
+
+def truncate_log(path: Path, step: int) -> int:
+    """Drop the rows past ``step`` (a run killed after its last checkpoint logged steps that its
+    resume trains again); returns how many were dropped."""
+    if not path.exists():
+        return 0
+    with path.open(newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return 0
+    header, body = rows[0], rows[1:]
+    if "step" not in header:
+        return 0
+    i = header.index("step")
+    keep = [r for r in body if not (len(r) > i and r[i].isdigit() and int(r[i]) > step)]
+    if len(keep) < len(body):
+        text = io.StringIO(newline="")
+        w = csv.writer(text)
+        w.writerow(header)
+        w.writerows(keep)
+        with AtomicFile(path) as f:
+            f.write(text.getvalue().encode())
+    return len(body) - len(keep)
 
 
 def plot_losses(log_path: Path, png_path: Path) -> None:

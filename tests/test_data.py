@@ -274,3 +274,19 @@ def quat_forward_shift(a, b, j):
     fwd = quat.rotate(hips, np.array([0.0, 0.0, 1.0]))
     d = b["world_pos"][:, :, j].astype(float) - a["world_pos"][:, :, j].astype(float)
     return (d * fwd).sum(-1)
+
+
+def test_bvh_files_are_found_whatever_the_case_of_their_suffix(tmp_path, walk_file):
+    """A folder of TAKE.BVH (Windows exporters) gave 'no BVH files under ...' though the file-name pattern
+    of the split is case-insensitive."""
+    import gzip
+
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "dataset-2_walk_normal_001.BVH").write_bytes(gzip.decompress(walk_file.read_bytes()))
+    (tmp_path / "sub" / "dataset-2_walk_normal_002.Bvh.GZ").write_bytes(walk_file.read_bytes())
+    (tmp_path / "notes.txt").write_text("not mocap")
+    found = list_bvh_files(tmp_path)
+    assert [f.name for f in found] == ["dataset-2_walk_normal_001.BVH", "dataset-2_walk_normal_002.Bvh.GZ"]
+    assert list_bvh_files(str(tmp_path / "**" / "*")) == found
+    a, b = load_motions(found, cache_dir=None)  # plain and gzip both read (gzip is told by its bytes)
+    np.testing.assert_array_equal(a.rotations, b.rotations)

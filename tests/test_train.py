@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import csv
 
+import pytest
 import torch
 
 from model.checkpoint import load_checkpoint
@@ -151,3 +152,184 @@ def test_eval_checks_its_outputs_before_evaluating(tmp_path, capsys, bundled_dat
     assert "--json" in capsys.readouterr().err
     assert eval_main(["--model", str(tmp_path / "afile"), *data]) == 2
     assert "not a readable checkpoint" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- the 3 Jan review of the training CLI
+
+
+def _tiny(tmp_path, data, out, *more):
+    return ["--data", str(data), "--out", str(out), "--files-limit", "4", "--batch-size", "8",
+            "--cache-dir", str(tmp_path / "cache"), "--val-windows", "16", *more]
+
+
+def test_fine_tuning_on_other_mocap_starts_a_split_of_its_own(tmp_path, bundled_data_dir):
+    """--init-from once checked the source's split hash too: fine-tuning on your own mocap (the point of
+    docs/your-own-mocap.md) failed with 'trained on split ...', --fresh or not. A resume still checks it."""
+    base, ft = tmp_path / "base", tmp_path / "ft"
+    assert main(_tiny(tmp_path, bundled_data_dir / "dataset-2", base, "--max-steps", "1")) == 0
+    assert main(_tiny(tmp_path, bundled_data_dir / "dataset-1", ft, "--init-from", str(base / "checkpoint.pt"),
+                      "--max-steps", "1")) == 0
+    src, ck = load_checkpoint(base), load_checkpoint(ft)
+    assert ck.split_hash and ck.split_hash != src.split_hash
+    assert ck.raw["init_split_hash"] == src.split_hash and ck.raw["split"]["hash"] == ck.split_hash
+    # resuming the fine-tuning run keeps where it came from, and must see its own split again
+    assert main(_tiny(tmp_path, bundled_data_dir / "dataset-1", ft, "--max-steps", "2")) == 0
+    assert load_checkpoint(ft).raw["init_split_hash"] == src.split_hash
+    assert main(_tiny(tmp_path, bundled_data_dir / "dataset-2", ft, "--max-steps", "3")) == 2
+
+
+def test_a_resume_keeps_the_runs_totals_and_so_its_schedule(tmp_path, bundled_data_dir, caplog):
+    """--max-steps and --time-budget were not in the checkpoint: a resume without them trained with no end
+    and the learning rate back at its peak. Now they are the checkpoint's unless given again (then said)."""
+    import logging
+
+    from model.config import ModelConfig
+    from model.trainer import lr_at
+
+    out = tmp_path / "run"
+    common = _tiny(tmp_path, bundled_data_dir / "dataset-2", out, "--log-every", "1")
+    # a budget of 4 ms stops the run after its first step: a run of 6 steps, stopped early
+    assert main(common + ["--max-steps", "6", "--time-budget", "0.0000667", "--set", "warmup_steps=0"]) == 0
+    assert load_checkpoint(out).step == 1 and load_checkpoint(out).raw["max_steps"] == 6
+    with caplog.at_level(logging.INFO, logger="sparseposer.train"):
+        assert main(common + ["--resume", "--time-budget", "0.5"]) == 0
+    assert "--max-steps 6, the checkpoint's" in caplog.text
+    assert "--time-budget 0.5 in place of the checkpoint's" in caplog.text
+    ck = load_checkpoint(out)
+    assert ck.step == 6 and ck.raw["time_budget_s"] == 30.0
+    cfg = ModelConfig.from_dict(ck.config.to_dict())
+    rows = {int(r["step"]): float(r["lr"]) for r in csv.DictReader((out / "log.csv").open()) if r["split"] == "train"}
+    for s in range(2, 7):  # the cosine over the 6 steps (the 30 s budget is far from spent)
+        assert rows[s] == pytest.approx(lr_at(cfg, s - 1, (s - 1) / 6), rel=1e-6), (s, rows)
+    assert rows[6] < 0.5 * cfg.lr
+    # and with neither flag: both totals are the checkpoint's, so a finished run stays finished
+    assert main(common + ["--resume"]) == 0
+    assert load_checkpoint(out).step == 6
+
+
+def test_the_log_has_each_step_once(tmp_path, bundled_data_dir):
+    """log.csv: a resume after a kill that followed a periodic checkpoint logged the steps past it twice;
+    --fresh appended the new run to the old one's log."""
+    import shutil
+
+    out = tmp_path / "run"
+    common = _tiny(tmp_path, bundled_data_dir / "dataset-2", out, "--log-every", "1", "--val-every", "2")
+    assert main(common + ["--max-steps", "2"]) == 0
+    shutil.copy(out / "checkpoint.pt", tmp_path / "at2.pt")
+    assert main(common + ["--max-steps", "4"]) == 0
+    # as if killed after step 4 with the last (periodic) checkpoint at step 2
+    shutil.copy(tmp_path / "at2.pt", out / "checkpoint.pt")
+    assert main(common + ["--max-steps", "4"]) == 0
+
+    def steps(path, split):
+        return [int(r["step"]) for r in csv.DictReader(path.open()) if r["split"] == split]
+
+    assert steps(out / "log.csv", "train") == [1, 2, 3, 4]
+    assert steps(out / "log.csv", "val") == [2, 2, 4, 4]  # each step's periodic and each run's final validation
+    assert main(common + ["--max-steps", "2", "--fresh"]) == 0
+    assert steps(out / "log.csv", "train") == [1, 2]
+    assert steps(out / "log.prev.csv", "train") == [1, 2, 3, 4]  # the old run's log, moved aside
+
+
+def test_bad_data_checkpoints_and_intervals_are_one_line(tmp_path, bundled_data_dir, capsys):
+    """Were tracebacks: a malformed BVH under --data, a corrupt checkpoint in --out (no word of --fresh),
+    --val-every 0 and --log-every 0 (ZeroDivisionError at step 1)."""
+    import shutil
+
+    good = bundled_data_dir / "dataset-2"
+    data = tmp_path / "data"  # two good files and a malformed one
+    data.mkdir()
+    for f in sorted(good.glob("*.bvh.gz"))[:2]:
+        (data / f.name).symlink_to(f)
+    (data / "x.bvh").write_text("HIERARCHY\nROOT Hips\n{\ngarbage\n")
+    run = tmp_path / "run"
+    (tmp_path / "corrupt").mkdir()
+    shutil.copy(sorted(good.glob("*.bvh.gz"))[0], tmp_path / "corrupt" / "checkpoint.pt")
+    for argv, words in ((_tiny(tmp_path, data, run, "--max-steps", "1"), "x.bvh:4: unexpected 'garbage'"),
+                        (_tiny(tmp_path, good, tmp_path / "corrupt", "--max-steps", "1"),
+                         "checkpoint.pt: not a readable checkpoint"),
+                        (_tiny(tmp_path, good, run, "--max-steps", "1", "--val-every", "0"),
+                         "--val-every must be at least 1, found 0"),
+                        (_tiny(tmp_path, good, run, "--max-steps", "1", "--log-every", "0"),
+                         "--log-every must be at least 1, found 0")):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert words in err[-1] and "Traceback" not in "\n".join(err), err
+        assert not (run / "checkpoint.pt").exists()
+        if "checkpoint" in words:
+            assert err[-1].endswith("(--fresh starts a new run over it)"), err
+    assert main(_tiny(tmp_path, good, tmp_path / "corrupt", "--max-steps", "1", "--fresh")) == 0
+
+
+def _start(tmp_path, bundled_data_dir, out):
+    """A training run in a process of its own, and its stderr up to its first progress line."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    # every window of 6 files (stride 1): a final validation of about a second, for the second Ctrl-C
+    argv = [sys.executable, "-m", "model.train", "--data", str(bundled_data_dir / "dataset-2"), "--out", str(out),
+            "--split", "style", "--val-styles", "dataset-2_active", "--set", "stride=1", "--batch-size", "8",
+            "--val-windows", "4096", "--val-every", "100000", "--cache-dir", str(tmp_path / "cache"),
+            "--time-budget", "1"]
+    p = subprocess.Popen(argv, cwd=repo, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    seen = []
+    for line in p.stderr:
+        seen.append(line)
+        if line.startswith("step 1 |"):
+            break
+    return p, seen
+
+
+def _until(p, seen, words):
+    for line in p.stderr:
+        seen.append(line)
+        if words in line:
+            return True
+    return False
+
+
+def test_ctrl_c_saves_and_a_second_one_aborts_in_one_line(tmp_path, bundled_data_dir):
+    """The first Ctrl-C said nothing until the end; the second, during the final validation, met the
+    default handler (restored too early): a KeyboardInterrupt traceback and no checkpoint."""
+    import signal
+    import time
+
+    out = tmp_path / "once"
+    p, seen = _start(tmp_path, bundled_data_dir, out)
+    p.send_signal(signal.SIGINT)
+    assert _until(p, seen, "stopping: saving the checkpoint (Ctrl-C again to abort without saving)"), "".join(seen)
+    seen += p.stderr.readlines()
+    assert p.wait(timeout=120) == 0, "".join(seen)
+    assert load_checkpoint(out).step >= 1 and "Traceback" not in "".join(seen)
+
+    out = tmp_path / "twice"
+    p, seen = _start(tmp_path, bundled_data_dir, out)
+    p.send_signal(signal.SIGINT)
+    assert _until(p, seen, "stopping: saving the checkpoint"), "".join(seen)
+    time.sleep(0.3)  # past the step it stopped at: into the final validation
+    p.send_signal(signal.SIGINT)
+    seen += p.stderr.readlines()
+    assert p.wait(timeout=120) == 130, "".join(seen)
+    assert "Traceback" not in "".join(seen), "".join(seen)
+    assert "the checkpoint was not saved" in seen[-1] and not (out / "checkpoint.pt").exists()
+
+
+def test_a_resumed_run_trains_on_the_batches_of_an_uninterrupted_one(tmp_path, bundled_data_dir):
+    """The sampler's and torch's random states were reseeded (seed + step) on resume, and the prefetcher's
+    look-ahead lost: a resumed run trained on other batches. The checkpoint now holds both states as of the
+    batch last trained on, so 1 + 3 steps give the weights of 4."""
+    common = ["--max-steps", "4", "--val-every", "2", "--set", "ik_input_noise_deg=2"]
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    # all three from the cache (it holds float32: a run that parsed the files differs in the last bit)
+    assert main(_tiny(tmp_path, bundled_data_dir / "dataset-2", tmp_path / "warm", "--max-steps", "0")) == 0
+    assert main(_tiny(tmp_path, bundled_data_dir / "dataset-2", whole, *common, "--time-budget", "1")) == 0
+    assert main(_tiny(tmp_path, bundled_data_dir / "dataset-2", parts, *common, "--time-budget", "0.0000667")) == 0
+    assert load_checkpoint(parts).step == 1
+    assert main(_tiny(tmp_path, bundled_data_dir / "dataset-2", parts, "--resume", "--time-budget", "1")) == 0
+    a, b = load_checkpoint(whole), load_checkpoint(parts)
+    assert a.step == b.step == 4
+    for x, y in ((a.generator, b.generator), (a.ik, b.ik)):
+        for (k, v), w in zip(x.state_dict().items(), y.state_dict().values()):
+            assert torch.equal(v, w), k
