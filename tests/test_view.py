@@ -120,11 +120,52 @@ def live():
                 messages.extend(decode_viser(ws.recv(timeout=0.5)))
             except TimeoutError:
                 continue
+    refusals = _try_other_sites(view.port)
     runner.join()
     stats = view.stats.as_dict()
     d.close()  # closes the view too (it is one of the daemon's outputs)
     return {"view": view, "html": html, "content_type": content_type, "messages": messages,
-            "frames": np.array(frames), "hmd": np.array(hmd), "stats": stats}
+            "frames": np.array(frames), "hmd": np.array(hmd), "stats": stats, "refusals": refusals}
+
+
+def _try_other_sites(port: int) -> dict[str, object]:
+    """What the running view answers to another site's page, a DNS-rebinding name and a Windows drive path."""
+    import http.client
+
+    from websockets.exceptions import InvalidStatus
+
+    out: dict[str, object] = {}
+
+    def get(path: str, host: str) -> int:
+        c = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+        c.request("GET", path, headers={"Host": host})
+        status = c.getresponse().status
+        c.close()
+        return status
+
+    here = f"127.0.0.1:{port}"
+    out["page"] = get("/", here)
+    out["rebinding"] = get("/", f"attacker.example:{port}")
+    out["drive"] = get("/C:/Windows/win.ini", here)
+    out["drive_escaped"] = get("/C:%5CWindows%5Cwin.ini", here)
+    for key, origin in (("own_origin", f"http://{here}"), ("other_origin", "http://evil.example")):
+        try:
+            with ws_client.connect(f"ws://{here}", origin=origin, subprotocols=[f"viser-v{viser.__version__}"],
+                                   max_size=None, open_timeout=10) as ws:
+                ws.recv(timeout=5)
+                out[key] = "open"
+        except InvalidStatus as e:
+            out[key] = e.response.status_code
+    return out
+
+
+def test_view_refuses_other_sites_pages_rebinding_and_drive_paths(live):
+    """127.0.0.1 kept other machines out, not other sites open in the user's browser: one could read the body
+    stream over a websocket (any Origin was accepted), and on Windows ``/C:/...`` escaped the client's folder."""
+    r = live["refusals"]
+    assert r["page"] == 200 and r["own_origin"] == "open"
+    assert r["other_origin"] == 403 and r["rebinding"] == 403
+    assert r["drive"] == 404 and r["drive_escaped"] == 404
 
 
 def test_view_serves_its_page_from_the_package(live):
@@ -203,3 +244,45 @@ def test_a_taken_port_moves_the_view_and_says_where(caplog):
             view.close()
     finally:
         held.close()
+
+
+def test_a_windows_drive_path_is_not_a_page_of_the_view():
+    """viser joins the path onto its client folder with pathlib: on Windows ``folder / "C:/x"`` is ``C:/x``
+    (checked here on the guard itself, whatever this machine's paths are)."""
+    from tracker_daemon.view.guard import refusal
+
+    here = {"Host": "127.0.0.1:8080"}
+    for path in ("/C:/Windows/win.ini", "/C:%5CWindows%5Cwin.ini", "/assets%5C..%5C..%5Cx", "/a%00b"):
+        assert refusal(path, here) == "not a page of the view", path
+    assert refusal("/", here) is None and refusal("/assets/index-abc.js?v=1", here) is None
+    assert refusal("/", {"Host": "localhost:8080"}) is None and refusal("/", {"Host": "[::1]:8080"}) is None
+    assert "not an address" in refusal("/", {"Host": "attacker.example"})
+    ws = {"Host": "127.0.0.1:8080", "Upgrade": "websocket"}
+    assert refusal("/", {**ws, "Origin": "http://127.0.0.1:8080"}) is None and refusal("/", ws) is None
+    assert "another site" in refusal("/", {**ws, "Origin": "http://127.0.0.1:9999"})
+
+
+def test_the_view_process_ends_with_a_daemon_killed_outright(tmp_path):
+    """A daemon killed (a crash, the task manager) never asked its view to stop: the view kept the port and
+    served a frozen body, and the next start moved to another port."""
+    code = ("import sys, time\n"
+            "from tracker_daemon.view import start_view\n"
+            "v = start_view(port=0)\n"
+            "print(v.port, flush=True)\n"
+            "time.sleep(600)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
+                            cwd=str(Path(__file__).resolve().parents[1]))
+    try:
+        port = int(proc.stdout.readline())
+        socket.create_connection(("127.0.0.1", port), timeout=5).close()  # listening
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
+    deadline = time.monotonic() + 15.0
+    while time.monotonic() < deadline:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=1).close()
+        except OSError:
+            return  # the port is free: the view process is gone
+        time.sleep(0.2)
+    pytest.fail(f"the view still listens on {port} 15 s after its daemon was killed")

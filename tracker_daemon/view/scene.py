@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
+import multiprocessing
 import signal
 import threading
 import time
@@ -24,6 +25,7 @@ import viser
 from tracker_daemon.kinematics import quat
 from tracker_daemon.kinematics.skeleton import PARENTS
 from tracker_daemon.tracking.sensors import N_SENSORS, SENSORS
+from tracker_daemon.view import guard
 from tracker_daemon.view.feed import ViewFeed, ViewSnapshot
 
 log = logging.getLogger(__name__)
@@ -133,6 +135,10 @@ def serve(feed_name: str, host: str, port: int, max_fps: float, conn) -> None:
     """The view process: draw the shared feed until the daemon asks it to stop. Reports
     ``("ready", port)`` or ``("error", one line)`` on ``conn``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl+C is the daemon's: it stops, then stops the view
+    guard.install()  # other sites' pages, DNS rebinding, Windows drive paths: refused before viser sees them
+    # a client that sends garbage makes the websockets library log a traceback; the daemon's console is no place for it
+    logging.getLogger("websockets").setLevel(logging.CRITICAL)
+    parent = multiprocessing.parent_process()  # a daemon killed outright never asks the view to stop
     feed = ViewFeed(feed_name)
     try:
         scene = ViewScene(feed, host, port, max_fps)
@@ -142,7 +148,7 @@ def serve(feed_name: str, host: str, port: int, max_fps: float, conn) -> None:
         return
     conn.send(("ready", scene.port))
     try:
-        while not feed.stop_requested:
+        while not feed.stop_requested and (parent is None or parent.is_alive()):
             feed.set_clients(scene.clients)
             time.sleep(0.1)
     finally:
