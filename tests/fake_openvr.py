@@ -5,7 +5,14 @@ Same names, signatures and constant values as pyopenvr 1.x (``openvr.init``,
 ``getTrackedDeviceClass``, ``getStringTrackedDeviceProperty``,
 ``getControllerRoleForTrackedDeviceIndex``, ``pollNextEvent``,
 ``acknowledgeQuit_Exiting``), plus test controls: connect / disconnect /
-press / quit / set_running.
+press / quit / set_running, and ``FakeDevice.serial_not_yet``.
+
+Errors surface as pyopenvr 2.x raises them: a failed property read raises the
+``openvr.error_code`` class named after its ETrackedPropertyError value (e.g.
+``openvr.error_code.TrackedProp_NotYetAvailable``, a ``TrackedPropertyError``,
+an ``OpenVRError``) with ``error_value`` set and an empty message. (The
+top-level ``openvr.TrackedProp_*`` names are the enum's integer values, and
+``openvr.TrackedPropertyError`` is the ctypes enum type, not the exception.)
 """
 from __future__ import annotations
 
@@ -27,6 +34,9 @@ TrackedControllerRole_Invalid = 0
 TrackedControllerRole_LeftHand = 1
 TrackedControllerRole_RightHand = 2
 Prop_SerialNumber_String = 1002
+TrackedProp_Success = 0
+TrackedProp_InvalidDevice = 5
+TrackedProp_NotYetAvailable = 9
 VREvent_TrackedDeviceActivated = 100
 VREvent_TrackedDeviceDeactivated = 101
 VREvent_TrackedDeviceUpdated = 102
@@ -57,6 +67,25 @@ class InitError_Init_NoServerForBackgroundApp(Exception):
 
 class IPCError(Exception):
     pass
+
+
+class error_code:  # stands in for pyopenvr's openvr.error_code package
+    class OpenVRError(Exception):
+        pass
+
+    class ErrorCode(OpenVRError):
+        def __init__(self, error_value, message=""):
+            super().__init__(message)  # pyopenvr passes no message: str(e) == ""
+            self.error_value = error_value
+
+    class TrackedPropertyError(ErrorCode):
+        pass
+
+    class TrackedProp_InvalidDevice(TrackedPropertyError):
+        pass
+
+    class TrackedProp_NotYetAvailable(TrackedPropertyError):
+        pass
 
 
 class HmdMatrix34_t:
@@ -99,6 +128,7 @@ class FakeDevice:
     valid: bool = True
     connected: bool = True
     result: int = TrackingResult_Running_OK
+    serial_not_yet: int = 0  # this many serial reads raise TrackedProp_NotYetAvailable (as just after connecting)
 
 
 class FakeSystem:
@@ -108,6 +138,7 @@ class FakeSystem:
         self.vr = vr
         self.alive = True
         self.pose_calls = 0
+        self.serial_calls = 0
 
     def _check(self) -> None:
         if not self.alive:
@@ -138,7 +169,14 @@ class FakeSystem:
     def getStringTrackedDeviceProperty(self, deviceIndex, prop):
         self._check()
         assert prop == Prop_SerialNumber_String
-        return self.vr.devices[deviceIndex].serial
+        self.serial_calls += 1
+        d = self.vr.devices.get(deviceIndex)
+        if d is None:
+            raise error_code.TrackedProp_InvalidDevice(TrackedProp_InvalidDevice)
+        if d.serial_not_yet > 0:
+            d.serial_not_yet -= 1
+            raise error_code.TrackedProp_NotYetAvailable(TrackedProp_NotYetAvailable)
+        return d.serial
 
     def getControllerRoleForTrackedDeviceIndex(self, deviceIndex):
         self._check()
@@ -162,6 +200,7 @@ class FakeOpenVR:
     """Pass an instance where the ``openvr`` module is expected."""
 
     VREvent_t = VREvent_t
+    error_code = error_code
 
     def __init__(self, running: bool = True):
         for name, value in globals().items():

@@ -2,6 +2,9 @@
 for connect, disconnect, invalid poses, button and quit events."""
 from __future__ import annotations
 
+import logging
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -129,6 +132,66 @@ def test_fake_ipc_failure_never_crashes():
     vr.fail_ipc = False
     now[0] = 1.0
     assert len(b.poll().devices) == 4
+
+
+def test_fake_serial_not_yet_available_is_asked_again(caplog):
+    """SteamVR answers TrackedProp_NotYetAvailable for a tracker's serial just after it connects: the backend
+    asks again (at most every serial_retry_s) and, meanwhile, reports the device with no serial, never a
+    made-up one that would stand for it for the rest of the session."""
+    vr, b, now = _setup()
+    vr.devices[6].serial_not_yet = 3
+    b.open()
+    with caplog.at_level(logging.INFO, logger="tracker_daemon.backends.openvr_backend"):
+        asked = vr.system.serial_calls
+        d6 = next(d for d in b.poll().devices if d.index == 6)
+        assert d6.serial == "" and d6.ok  # there, tracked, with no identity
+        assert vr.system.serial_calls - asked == 5  # all five devices asked once
+        for t in (0.1, 0.2, 0.3, 0.4):  # not every 60 Hz poll
+            now[0] = t
+            assert next(d for d in b.poll().devices if d.index == 6).serial == ""
+        assert vr.system.serial_calls - asked == 5
+        for t in (0.5, 1.0):  # the second and third answers are still not yet
+            now[0] = t
+            assert next(d for d in b.poll().devices if d.index == 6).serial == ""
+        assert vr.system.serial_calls - asked == 7
+        now[0] = 1.5
+        assert next(d for d in b.poll().devices if d.index == 6).serial == "LHR-TRK00001"
+        now[0] = 5.0
+        assert next(d for d in b.poll().devices if d.index == 6).serial == "LHR-TRK00001"
+        assert vr.system.serial_calls - asked == 8  # known: not asked again
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert warnings == ["device 6 has no serial yet (TrackedProp_NotYetAvailable); asking again until it has"]
+    assert any(r.levelno == logging.INFO and "device 6 (GenericTracker) found its serial: LHR-TRK00001" in r.getMessage()
+               for r in caplog.records)
+
+
+def test_a_foot_tracker_whose_serial_comes_late_gets_its_role():
+    """The reviewer's case: the left foot's serial is not yet available on the first read. Until it is,
+    the calibration matches nothing to the foot; once it is, the foot is found and tracked."""
+    from calibration.apply import ROLES
+    from tracker_daemon.app.session import calibrate_from_stream
+    from tracker_daemon.backends.replay import ReplayBackend
+
+    walk = Path(__file__).resolve().parents[1] / "examples" / "walk.jsonl.gz"
+    replay = ReplayBackend(walk, realtime=False)
+    replay.open()
+    calibration, _ = calibrate_from_stream(replay)
+    replay.close()
+    frame0 = read_poselog(walk).frames[0]
+    vr = fo.FakeOpenVR()
+    for d in frame0.devices:
+        vr.connect(d.index, fo.FakeDevice(d.device_class, d.serial, role=d.role, matrix=d.matrix), event=False)
+    foot = next(d.index for d in frame0.devices if d.serial == calibration.devices["LeftFoot"].serial)
+    vr.devices[foot].serial_not_yet = 1
+    now = [0.0]
+    b = OpenVRBackend(openvr_module=vr, clock=lambda: now[0])
+    b.open()
+    k = ROLES.index("LeftFoot")
+    valid = []
+    for i in range(60):  # 1 s at 60 Hz
+        now[0] = i / 60
+        valid.append(bool(calibration.apply(b.poll()).valid[k]))
+    assert valid == [False] * 30 + [True] * 30, valid  # asked again after 0.5 s, then found and used
 
 
 def test_open_raises_with_fake_when_steamvr_is_down():

@@ -4,7 +4,10 @@ The backend initialises OpenVR as a background application (it never starts
 SteamVR and needs no HMD display), and on every poll reads
 ``getDeviceToAbsoluteTrackingPose(TrackingUniverseStanding, 0, k_unMaxTrackedDeviceCount)``.
 Device class, serial and controller role are read once per device and again
-when OpenVR says a device was activated or changed role. When SteamVR quits,
+when OpenVR says a device was activated or changed role. A serial OpenVR does
+not know yet (``TrackedProp_NotYetAvailable`` just after a tracker connects) is
+asked for again every ``serial_retry_s`` until it comes; meanwhile the device is
+reported with serial ``""`` (no identity: no calibrated role is given to it). When SteamVR quits,
 the backend acknowledges (``acknowledgeQuit_Exiting``), shuts OpenVR down and
 keeps trying to reconnect with a growing backoff; meanwhile ``poll`` answers
 frames with no devices. It never raises from ``poll``.
@@ -115,8 +118,9 @@ class _CaptureStderr:
 @dataclass
 class _DeviceInfo:
     device_class: str
-    serial: str
+    serial: str  # "" while OpenVR has none yet
     role: str | None
+    serial_retry_at: float = 0.0  # when to ask for a missing serial again
 
 
 class OpenVRBackend:
@@ -128,6 +132,7 @@ class OpenVRBackend:
         retry_max_s: float = 30.0,
         clock: Callable[[], float] = time.perf_counter,  # (not monotonic: backends/base.py says why)
         max_events_per_poll: int = 64,
+        serial_retry_s: float = 0.5,
     ):
         self._ovr = openvr_module
         self.classes = tuple(classes)
@@ -135,6 +140,7 @@ class OpenVRBackend:
         self.retry_max_s = retry_max_s
         self.clock = clock
         self.max_events_per_poll = max_events_per_poll
+        self.serial_retry_s = serial_retry_s
         self.system: Any = None
         self.connected = False  # OpenVR initialised and usable
         self.reconnects = 0
@@ -227,26 +233,39 @@ class OpenVRBackend:
         log.warning("reconnected to SteamVR")
 
     # -- devices
-    def _device_info(self, i: int) -> _DeviceInfo | None:
+    def _device_info(self, i: int, now: float) -> _DeviceInfo | None:
         info = self._info.get(i)
         if info is not None:
+            if not info.serial and now >= info.serial_retry_at:
+                info.serial = self._serial(i, info, now)
+                if info.serial:
+                    self._warned.discard(f"serial{i}")  # a later device at this index gets its own warning
+                    log.info("device %d (%s) found its serial: %s", i, info.device_class, info.serial)
             return info
         s = self.system
         cls = self._lookup(_CLASS_CONSTANTS, s.getTrackedDeviceClass(i))
         if cls is None:  # TrackedDeviceClass_Invalid: no device at this index
             return None
-        try:
-            serial = s.getStringTrackedDeviceProperty(i, self._const("Prop_SerialNumber_String"))
-        except Exception as e:  # TrackedPropertyError: not known yet
-            self._warn_once(f"serial{i}", f"device {i} has no serial yet ({_error_name(e)})")
-            serial = f"index-{i}"
         role = None
         if cls == "Controller":
             role = self._lookup(_ROLE_CONSTANTS, s.getControllerRoleForTrackedDeviceIndex(i))
-        info = _DeviceInfo(cls, str(serial), role)
+        info = _DeviceInfo(cls, "", role)
+        info.serial = self._serial(i, info, now)
         self._info[i] = info
-        log.info("device %d: %s %s%s", i, cls, info.serial, f" ({role})" if role else "")
+        log.info("device %d: %s %s%s", i, cls, info.serial or "(no serial yet)", f" ({role})" if role else "")
         return info
+
+    def _serial(self, i: int, info: _DeviceInfo, now: float) -> str:
+        """The device's serial, or "" when OpenVR has none yet (asked again ``serial_retry_s`` later:
+        a placeholder would be a fake identity, and the 60 Hz poll need not ask every frame)."""
+        try:
+            serial = str(self.system.getStringTrackedDeviceProperty(i, self._const("Prop_SerialNumber_String")))
+        except Exception as e:  # pyopenvr raises openvr.error_code.TrackedProp_NotYetAvailable and the like
+            serial = ""
+            self._warn_once(f"serial{i}", f"device {i} has no serial yet ({_error_name(e)}); asking again until it has")
+        if not serial:
+            info.serial_retry_at = now + self.serial_retry_s
+        return serial
 
     def _warn_once(self, key: str, msg: str) -> None:
         if key not in self._warned:
@@ -314,7 +333,7 @@ class OpenVRBackend:
                 p = poses[i]
                 if not p.bDeviceIsConnected and i not in self._info:
                     continue
-                info = self._device_info(i)
+                info = self._device_info(i, now)
                 if info is None or info.device_class not in self.classes:
                     continue
                 m = p.mDeviceToAbsoluteTracking.m
