@@ -183,3 +183,24 @@ def test_reader_streams(tmp_path):
         assert r.header["format"] == FORMAT
         assert next(r).t == 0.0
         assert len(list(r)) == 3
+
+
+@pytest.mark.parametrize("name", ["c.jsonl", "c.jsonl.gz"])
+def test_a_flushed_recording_cut_off_reads_as_far_as_it_got(tmp_path, name):
+    """A recording (``flush_s``) lives in a visible ``.partial`` file and is flushed (gzip: Z_SYNC_FLUSH);
+    the file as a crash would leave it, cut off after the flush, reads up to there with on_error="skip"
+    (the replay's default: `run --log`, `record --log`), and strictly not at all for gzip."""
+    p = tmp_path / name
+    w = PoseLogWriter(p, header=make_header(source="test"), flush_s=3600.0)
+    assert w.tmp.name.startswith(name + ".") and w.tmp.name.endswith(".partial") and w.tmp.parent == tmp_path
+    frames = _frames(5)
+    w.write_all(frames[:3])
+    w.flush()
+    w.write_all(frames[3:])  # in the compressor / the buffer: lost in a crash
+    crashed = tmp_path / "crashed"
+    crashed.write_bytes(w.tmp.read_bytes() + (b"\x12\x34" if name.endswith(".gz") else b'{"t":0.1,"dev'))
+    log = read_poselog(crashed, on_error="skip")
+    assert [f.t for f in log.frames] == pytest.approx([f.t for f in frames[:3]], abs=1e-6)
+    assert not p.exists()
+    assert w.close() == p and len(read_poselog(p).frames) == 5
+    assert sorted(q.name for q in tmp_path.iterdir()) == sorted(["crashed", name])  # the .partial renamed

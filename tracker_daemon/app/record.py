@@ -2,7 +2,8 @@
 
 Polls the OpenVR backend at a fixed rate (absolute deadlines, no drift) and
 writes every frame; Ctrl-C (or ``--duration``) ends the recording and the log
-is moved into place atomically. ``--log FILE`` re-records a replay instead
+is moved into place atomically. Until then it is ``NAME.XXXXXXXX.partial`` beside it, flushed every
+``FLUSH_S`` seconds: what a crash leaves, readable as far as it got. ``--log FILE`` re-records a replay instead
 (to trim, re-rate or clean a log: malformed lines are dropped).
 """
 from __future__ import annotations
@@ -12,7 +13,7 @@ import logging
 import math
 import threading
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from tracker_daemon.app.errors import UserError
 from tracker_daemon.app.session import SignalStop, open_backend
@@ -32,6 +33,10 @@ log = logging.getLogger(__name__)
 MIN_DECIMALS, MAX_DECIMALS = 3, 17
 
 
+# How often a recording is flushed to its file (for gzip a sync point): what a crash loses at most.
+FLUSH_S = 2.0
+
+
 def record(
     backend: Any,
     out: str | Path,
@@ -42,17 +47,25 @@ def record(
     source: str = "openvr",
     max_frames: int | None = None,
     stop: threading.Event | None = None,
+    started: Callable[[Path], None] | None = None,
 ) -> dict[str, Any]:
     """Poll an opened ``backend`` and write its frames to ``out`` until it ends, ``duration_s``
     passes, ``max_frames`` are written, ``stop`` is set or Ctrl-C. Returns a summary dict.
-    Real time: the daemon's own pacer (absolute deadlines, Windows' 1 ms timer)."""
+    Real time: the daemon's own pacer (absolute deadlines, Windows' 1 ms timer).
+
+    The frames go to ``NAME.XXXXXXXX.partial`` beside ``out`` (``started`` is told its name), flushed
+    every ``FLUSH_S``, renamed to ``out`` at the end. A write that fails (a full disk) ends the recording,
+    and the frames written before it are kept in ``out``: a :class:`UserError` says how many."""
     header = make_header(source=source, rate_hz=rate_hz)
-    frames = events = 0
+    events = 0
     serials: set[str] = set()
     pacer = Pacer(rate_hz)
-    with WindowsTimer(), PoseLogWriter(out, header=header, decimals=decimals) as w:
-        pacer.start()
-        try:
+    w = PoseLogWriter(out, header=header, decimals=decimals, flush_s=FLUSH_S)  # (OSError: nothing written yet)
+    if started is not None:
+        started(w.tmp)
+    pacer.start()
+    try:
+        with WindowsTimer():
             while stop is None or not stop.is_set():
                 if realtime:
                     pacer.wait()
@@ -60,19 +73,39 @@ def record(
                 if f is None:
                     break
                 w.write(f)
-                frames += 1
                 events += len(f.events)
                 serials.update(d.serial for d in f.devices)
-                if max_frames is not None and frames >= max_frames:
+                if max_frames is not None and w.frames_written >= max_frames:
                     break
                 if duration_s is not None and pacer.clock() - pacer.t0 >= duration_s:
                     break
                 if realtime:
                     pacer.finish()  # far behind: the missed deadlines are skipped, the grid kept
-        except KeyboardInterrupt:
-            pass
-    return {"frames": frames, "events": events, "devices": sorted(serials), "overruns": pacer.overruns,
-            "seconds": pacer.clock() - pacer.t0, "out": str(out)}
+    except KeyboardInterrupt:
+        pass
+    except OSError:
+        if w.error is None:  # not the log's: what was recorded is kept all the same (finally)
+            raise
+    finally:
+        _finish(w, out)
+    summary = {"frames": w.frames_written, "events": events, "devices": sorted(serials), "overruns": pacer.overruns,
+               "seconds": pacer.clock() - pacer.t0, "out": str(out)}
+    if w.error is not None:
+        raise UserError(f"cannot write {out} ({w.error.strerror or w.error}): the recording stopped there; "
+                        f"its first {w.frames_written} frames are kept in {out}")
+    return summary
+
+
+def _finish(w: PoseLogWriter, out: str | Path) -> None:
+    try:
+        w.close()
+    except KeyboardInterrupt:  # a Ctrl+C while the file was finished, held until it was safe: it was stopping anyway
+        if not w.tmp.exists() and not Path(out).is_file():
+            raise
+    except OSError as e:
+        why = (w.error or e).strerror or w.error or e
+        kept = f"the recording so far is kept in {w.tmp}" if w.tmp.is_file() else "nothing could be kept"
+        raise UserError(f"cannot write {out} ({why}): {kept}") from None
 
 
 def add_record_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -110,14 +143,19 @@ def run_record(args: argparse.Namespace) -> int:
         backend = make_backend("openvr", classes=DEFAULT_CLASSES + stations)
         realtime, source = True, "openvr"
     open_backend(backend)  # SteamVR not running, or a log that cannot be read: one line
-    if realtime:
-        print(f"recording to {args.out} at {args.rate:g} Hz; Ctrl-C to stop", flush=True)
+
+    def started(tmp: Path) -> None:  # (the name a crash leaves the recording under)
+        if realtime:
+            print(f"recording to {tmp} (renamed to {args.out} at the end) at {args.rate:g} Hz; Ctrl-C to stop",
+                  flush=True)
+
     stop = threading.Event()
-    # Ctrl-C, Ctrl+Break, SIGTERM, and on Windows the console window closing: the log is finished and kept
+    # Ctrl-C, Ctrl+Break, SIGTERM, SIGHUP (the terminal closed), and on Windows the console window closing:
+    # the log is finished and kept
     with SignalStop(stop.set):
         try:
             summary = record(backend, args.out, rate_hz=args.rate, duration_s=args.duration, realtime=realtime,
-                             decimals=args.decimals, source=source, stop=stop)
+                             decimals=args.decimals, source=source, stop=stop, started=started)
         except OSError as e:  # a PoseLogError (a ValueError) names its file and line itself
             raise UserError(f"cannot write {args.out} ({e.strerror or e})") from None
         finally:

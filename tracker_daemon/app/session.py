@@ -220,7 +220,7 @@ CONSOLE_GRACE_S = 4.5
 
 
 class SignalStop:
-    """SIGINT / SIGTERM (and Ctrl+Break on Windows) -> a clean stop of the loop; restored on exit.
+    """SIGINT / SIGTERM (and Ctrl+Break on Windows, SIGHUP elsewhere) -> a clean stop of the loop; restored on exit.
 
     On Windows the console window closing (or a logoff, a shutdown) stops the loop too, and holds the process
     until the ``with`` block has finished (at most ``CONSOLE_GRACE_S``): the statistics, the BVH and a
@@ -260,6 +260,8 @@ class SignalStop:
         sigs = [signal.SIGINT, signal.SIGTERM]
         if hasattr(signal, "SIGBREAK"):
             sigs.append(signal.SIGBREAK)  # type: ignore[attr-defined]
+        if hasattr(signal, "SIGHUP"):  # POSIX: the terminal closed (by default it ends the process, files unwritten)
+            sigs.append(signal.SIGHUP)
         for s in sigs:
             try:
                 self._old[s] = signal.signal(s, self._handler)

@@ -20,6 +20,8 @@ import io
 import json
 import logging
 import math
+import struct
+import time
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,7 +35,7 @@ from tracker_daemon.backends.base import (
     DeviceSample,
     FrameSample,
 )
-from tracker_daemon.files.atomic import AtomicFile
+from tracker_daemon.files.atomic import AtomicFile, DeferSignals
 
 log = logging.getLogger(__name__)
 
@@ -394,11 +396,31 @@ def _dumps(obj: Any) -> str:
     return json.dumps(obj, separators=(",", ":"), allow_nan=True)
 
 
+GZIP_END = b"\x03\x00"  # an empty final deflate block: ends a stream that a sync flush left byte-aligned
+WRITE_CHUNK = 1 << 16  # bytes gathered before a write to the file
+
+
+@dataclass
+class _Mark:
+    """Where the file ends after a sync point or a salvaged frame: a finished log can be cut there."""
+
+    offset: int
+    frames: int
+    crc: int = 0
+    size: int = 0
+
+
 class PoseLogWriter:
     """Writes a pose log atomically (:class:`~tracker_daemon.files.atomic.AtomicFile`): to a
     temporary file beside ``path``, renamed over ``path`` on :meth:`close` (also after Ctrl-C
     inside ``with``); :meth:`abort`, or any other exception inside ``with``, discards it.
-    ``compress=None`` gzips when the name ends in ``.gz``."""
+    ``compress=None`` gzips when the name ends in ``.gz``.
+
+    ``flush_s`` (recordings): the temporary file is visible (``NAME.XXXXXXXX.partial``) and the stream is
+    flushed to it every ``flush_s`` seconds (for gzip a Z_SYNC_FLUSH), so that a crash leaves a log that
+    reads as far as it got; a write that fails (a full disk) sets :attr:`error`, and :meth:`close` then
+    keeps the frames that are whole on disk (a finished gzip stream) instead of raising them away. A
+    finish that fails keeps the temporary file (:attr:`tmp`)."""
 
     def __init__(
         self,
@@ -407,63 +429,155 @@ class PoseLogWriter:
         decimals: int | None = 6,
         compress: bool | None = None,
         compresslevel: int = 6,
+        flush_s: float | None = None,
     ):
         self.path = Path(path)
         self.decimals = decimals
         self.frames_written = 0
+        self.flush_s = flush_s
+        self.error: OSError | None = None  # the first write that failed
         compress = self.path.name.endswith(".gz") if compress is None else compress
-        self._out: AtomicFile | None = AtomicFile(self.path)
-        raw = self._out.file
-        if compress:
-            self._gz = gzip.GzipFile(filename="", mode="wb", fileobj=raw, compresslevel=compresslevel, mtime=0)
-            self._f = io.TextIOWrapper(self._gz, encoding="utf-8", newline="\n")
-        else:
-            self._gz = None
-            self._f = io.TextIOWrapper(raw, encoding="utf-8", newline="\n")
+        # (gzip written here, not by GzipFile: a sync point must be known to cut a damaged stream back to)
+        self._z = zlib.compressobj(compresslevel, zlib.DEFLATED, -zlib.MAX_WBITS) if compress else None
+        self._crc = self._size = 0
+        self._buf = bytearray()
+        self._out: AtomicFile | None = AtomicFile(self.path, partial=flush_s is not None, buffering=0)
+        self.tmp = self._out.tmp
+        self._raw = self._out.file
+        self._mark: _Mark | None = None  # the last sync point (flush_s only)
+        self._mark_z: Any = None  # the compressor as it was there
+        self._pending: list[bytes] = []  # the lines written since
         h = dict(header) if header else make_header()
         h["format"], h["version"] = FORMAT, VERSION
-        self._f.write(_dumps(h) + "\n")
+        try:
+            if compress:  # GzipFile's header with mtime 0: the same bytes as before
+                xfl = {9: b"\x02", 1: b"\x04"}.get(compresslevel, b"\x00")
+                self._buf += b"\x1f\x8b\x08\x00\x00\x00\x00\x00" + xfl + b"\xff"
+            self._put((_dumps(h) + "\n").encode("utf-8"), frame=False)
+            if flush_s is not None:
+                self.flush()  # a crash from here on leaves at least the header
+        except BaseException:
+            self.abort()
+            raise
 
     def write(self, frame: FrameSample) -> None:
-        self._f.write(_dumps(frame_to_dict(frame, self.decimals)) + "\n")
+        if self.error is not None:
+            raise self.error
+        self._put((_dumps(frame_to_dict(frame, self.decimals)) + "\n").encode("utf-8"))
         self.frames_written += 1
+        if self.flush_s is not None and time.monotonic() >= self._next_flush:
+            self.flush()
 
     def write_all(self, frames: Iterable[FrameSample]) -> None:
         for f in frames:
             self.write(f)
 
-    def close(self) -> None:
-        """Finish the file and move it into place."""
-        if self._out is None:
-            return
-        out, self._out = self._out, None
+    def _put(self, line: bytes, frame: bool = True) -> None:
+        if self.flush_s is not None and frame:
+            self._pending.append(line)
+        if self._z is not None:
+            self._crc = zlib.crc32(line, self._crc)
+            self._size += len(line)
+            line = self._z.compress(line)
+        self._buf += line
+        if len(self._buf) >= WRITE_CHUNK:
+            self._drain()
+
+    def _drain(self) -> None:
+        data = bytes(self._buf)
+        self._buf.clear()
         try:
-            self._f.flush()
-            self._f.detach()  # the AtomicFile syncs and closes the file itself
-            if self._gz is not None:
-                self._gz.close()  # writes gzip's trailer; the file itself stays open
-        except BaseException:
-            self._close_quietly()
-            out.discard()
+            n = 0
+            while n < len(data):  # a raw write may take part of it (a disk filling up)
+                n += self._raw.write(data[n:] if n else data)
+        except OSError as e:
+            self.error = self.error or e
             raise
-        out.commit()
+
+    def flush(self) -> None:
+        """Everything written so far to the file (not synced to disk): a sync point a crash or a full disk
+        cuts the log back to at worst."""
+        if self.error is not None:
+            raise self.error
+        if self._z is not None:
+            self._buf += self._z.flush(zlib.Z_SYNC_FLUSH)
+        self._drain()
+        self._mark = _Mark(self._raw.tell(), self.frames_written, self._crc, self._size)
+        if self._z is not None:
+            self._mark_z = self._z.copy()
+        self._pending.clear()
+        self._next_flush = time.monotonic() + (self.flush_s or 0.0)
+
+    def close(self) -> Path:
+        """Finish the file and move it into place; returns its path. After a write error (``flush_s``):
+        the frames whole on disk are kept (:attr:`frames_written`) and :attr:`error` says why the rest is
+        not. A second Ctrl+C meanwhile waits until it is done."""
+        if self._out is None:
+            return self.path
+        out, self._out = self._out, None
+        with DeferSignals(self.path):
+            try:
+                if self.error is None:
+                    try:
+                        if self._z is not None:  # (sync, then finish: the bytes GzipFile wrote, examples/ included)
+                            self._buf += self._z.flush(zlib.Z_SYNC_FLUSH) + self._z.flush(zlib.Z_FINISH)
+                            self._buf += struct.pack("<II", self._crc, self._size & 0xFFFFFFFF)
+                        self._drain()
+                    except OSError:
+                        if self._mark is None:
+                            raise
+                if self.error is not None:
+                    if self._mark is None:
+                        raise self.error
+                    self._salvage()
+            except BaseException:
+                if out.partial:
+                    out.keep()
+                else:
+                    out.discard()
+                raise
+            return out.commit()
+
+    def _salvage(self) -> None:
+        """After a failed write: cut the file back to the last sync point, write as many of the lines
+        since as still fit, and end the stream where the last one that fit ends."""
+        assert self._mark is not None
+        marks = [self._mark]
+        self._raw.truncate(self._mark.offset)
+        self._raw.seek(self._mark.offset)
+        z = self._mark_z
+        self._buf.clear()
+        for line in self._pending:
+            m = marks[-1]
+            self._buf += z.compress(line) + z.flush(zlib.Z_SYNC_FLUSH) if z is not None else line
+            try:
+                self._drain()
+            except OSError:
+                break
+            marks.append(_Mark(self._raw.tell(), m.frames + 1, zlib.crc32(line, m.crc), m.size + len(line)))
+        self._buf.clear()
+        while True:  # the end (gzip: 10 bytes) may not fit after the last line: one line fewer then
+            m = marks.pop()
+            self._raw.truncate(m.offset)
+            self._raw.seek(m.offset)
+            if z is not None:
+                self._buf += GZIP_END + struct.pack("<II", m.crc, m.size & 0xFFFFFFFF)
+            try:
+                self._drain()
+                break
+            except OSError:
+                self._buf.clear()
+                if not marks:
+                    raise
+        self.frames_written = m.frames
+        log.debug("%s: kept %d frames after %s", self.path, m.frames, self.error)
 
     def abort(self) -> None:
         """Discard what was written; ``path`` is left untouched."""
         if self._out is None:
             return
         out, self._out = self._out, None
-        self._close_quietly()
         out.discard()
-
-    def _close_quietly(self) -> None:
-        # Closed now, so that nothing is flushed into the discarded file when they are collected.
-        for stream in (self._f, self._gz):
-            try:
-                if stream is not None:
-                    stream.close()
-            except (OSError, ValueError):
-                pass
 
     def __enter__(self) -> "PoseLogWriter":
         return self

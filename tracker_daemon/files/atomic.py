@@ -4,7 +4,8 @@ Every file the daemon writes (calibration, statistics JSON, BVH) goes through
 :func:`write_atomic` (or :class:`AtomicFile` for streamed writes): a temporary file beside the target (same folder, so the
 rename stays on one volume, as Windows needs), flushed to disk, then renamed
 over the target. A failure at any point removes the temporary file and leaves
-the target as it was.
+the target as it was (recordings keep theirs, visible: ``partial=True``), and a
+Ctrl+C during the finish waits until it is done (:class:`DeferSignals`).
 
 :func:`check_output_path` runs when a command starts, so that a typo in
 ``--stats-json`` is reported at once, not after a ten-minute session.
@@ -13,9 +14,15 @@ from __future__ import annotations
 
 import errno
 import gzip
+import logging
 import os
+import signal
 import tempfile
+import threading
 from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
 
 
 def _read_umask() -> int:
@@ -37,42 +44,65 @@ class AtomicFile:
     the target; :meth:`discard` (or an exception inside ``with``) removes it. This is the
     project's one place that renames a file into place: streaming writers (pose logs,
     recordings) and libraries that write to a file object (torch, numpy, matplotlib) use it.
+
+    ``partial=True`` (recordings): the temporary file has a visible name, ``NAME.XXXXXXXX.partial``, so that
+    what a crash leaves is findable, and a :meth:`commit` that fails keeps it (closed) instead of removing it.
+    ``buffering=0``: :attr:`file` is the unbuffered raw file (a writer that buffers and truncates itself).
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, partial: bool = False, buffering: int = -1) -> None:
         self.path = Path(path)
+        self.partial = partial
         _check_target(self.path)
+        prefix, suffix = (f"{self.path.name}.", ".partial") if partial else (f".{self.path.name}.", ".tmp")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
+            fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=self.path.parent)
         except OSError as e:  # name the file the user asked for, not our temporary one
             raise OSError(e.errno, e.strerror or str(e), str(self.path)) from None
-        self.tmp = Path(tmp)
-        self.file = os.fdopen(fd, "wb")
+        self.tmp = self.path.parent / Path(tmp).name  # (mkstemp's is absolute; this one reads like the target)
+        self.file = os.fdopen(fd, "wb", buffering=buffering)
         if hasattr(os, "fchmod"):  # POSIX: mkstemp makes it 0600; give it what a plain open() would
             os.fchmod(self.file.fileno(), 0o666 & ~_UMASK)
         self.done = False
 
     def commit(self) -> Path:
-        """Flush, sync and rename over the target. Removes the temporary file on failure."""
+        """Flush, sync and rename over the target. Removes the temporary file on failure (``partial``:
+        keeps it, closed). A Ctrl+C meanwhile waits until it is done (:class:`DeferSignals`)."""
         if self.done:
             return self.path
-        try:
-            self.file.flush()
-            os.fsync(self.file.fileno())
-            self.file.close()
-            _check_target(self.path)  # it may have become something else meanwhile
-            os.replace(self.tmp, self.path)
-        except OSError as e:
-            self.discard()
-            if e.filename == str(self.path):
+        with DeferSignals(self.path):
+            try:
+                self.file.flush()
+                os.fsync(self.file.fileno())
+                self.file.close()
+                _check_target(self.path)  # it may have become something else meanwhile
+                os.replace(self.tmp, self.path)
+            except OSError as e:
+                self._give_up()
+                if e.filename == str(self.path):
+                    raise
+                raise OSError(e.errno, e.strerror or str(e), str(self.path)) from None
+            except BaseException:
+                self._give_up()
                 raise
-            raise OSError(e.errno, e.strerror or str(e), str(self.path)) from None
-        except BaseException:
-            self.discard()
-            raise
-        self.done = True
+            self.done = True
         return self.path
+
+    def _give_up(self) -> None:
+        if self.partial:
+            self.keep()
+        else:
+            self.discard()
+
+    def keep(self) -> Path:
+        """Close the temporary file and leave it where it is (not renamed): what a failed finish leaves."""
+        self.done = True
+        try:
+            self.file.close()
+        except OSError:
+            pass
+        return self.tmp
 
     def discard(self) -> None:
         """Forget what was written; the target stays as it was (idempotent)."""
@@ -94,6 +124,51 @@ class AtomicFile:
             self.commit()
         else:
             self.discard()
+
+
+# The signals that would end a finish half-way (a second Ctrl+C, Ctrl+Break, a kill, the terminal closing).
+DEFERRED_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGBREAK", "SIGHUP") if hasattr(signal, n))
+
+
+class DeferSignals:
+    """``with DeferSignals(path):`` the signals above are held while a file is finished (a gzip trailer, the
+    fsync, the rename), then handed to the handler that was in place: an impatient second Ctrl+C no longer
+    interrupts the finish and loses the file; it takes effect once the file is safe. Main thread only (Python
+    runs signal handlers there); elsewhere a no-op. Nests."""
+
+    def __init__(self, path: str | Path = "") -> None:
+        self.path = path
+        self._old: dict[int, Any] = {}
+        self._held: list[int] = []
+
+    def _hold(self, signum: int, _frame: Any) -> None:
+        if not self._held and getattr(self._old.get(signum), "__func__", None) is not DeferSignals._hold:
+            log.warning("finishing %s first (a moment)", self.path)  # (said once, by the outermost)
+        self._held.append(signum)
+
+    def __enter__(self) -> "DeferSignals":
+        if threading.current_thread() is threading.main_thread():
+            for s in DEFERRED_SIGNALS:
+                try:
+                    self._old[s] = signal.signal(s, self._hold)
+                except (ValueError, OSError):
+                    pass
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for s, h in self._old.items():
+            try:
+                signal.signal(s, h)
+            except (ValueError, OSError, TypeError):  # (None: a handler not set from Python)
+                pass
+        held, self._held = self._held, []
+        for s in dict.fromkeys(held):  # each signal once, to the handler it was meant for
+            old = self._old.get(s)
+            if callable(old):
+                old(s, None)
+            elif old == signal.SIG_DFL:
+                signal.raise_signal(s)
+        self._old.clear()
 
 
 def _check_target(path: Path) -> None:
