@@ -62,6 +62,7 @@ class Rig:
     up: str = "Y"  # Y | Z
     order: str = "zxy"
     toes_end_site: bool = False  # no toe joints: the foot's End Site is where the toes are
+    pelvis: str | None = None  # a still joint on the hips that both thighs hang from (DAZ Genesis)
 
 
 def sided(left: dict[str, str], centre: dict[str, str], left_word: str, right_word: str) -> dict[str, str]:
@@ -146,6 +147,12 @@ def express(motion: CanonicalMotion, rig: Rig, path: Path) -> Path:
             continue
         p = PARENTS[j]
         parent = index[JOINT_NAMES[p]] if p >= 0 else -1
+        if rig.pelvis and cname.endswith("UpperLeg"):
+            if rig.pelvis not in index:
+                hips = JOINT_INDEX["Hips"]
+                index[rig.pelvis] = add(rig.pelvis, parent, F["Hips"], quat.mul(quat.mul(W, rot[:, hips]), F["Hips"]),
+                                        tpose[hips])
+            parent = index[rig.pelvis]
         for e in (e for e in rig.extras if e.child == cname):
             bone = tpose[j] - tpose[p]
             c_parent = rot[:, p]

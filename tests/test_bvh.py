@@ -89,6 +89,7 @@ MOTION
         (GOOD_HEADER + "Frames: 1\nFrame Time: 0.03\n0 0 0 0 0\n", ":14", "has 5 values, expected 6"),
         (GOOD_HEADER + "Frames: 1\nFrame Time: 0.03\n0 0 x 0 0 0\n", ":14", "non-number 'x'"),
         (GOOD_HEADER + "Frames: many\nFrame Time: 0.03\n", ":12", "bad frame count"),
+        (GOOD_HEADER + "Frames: 0\nFrame Time: 0.03\n", ":12", "no frames"),
         (GOOD_HEADER.replace("OFFSET 0 0 0", "OFFSET 0 0"), ":4", "OFFSET needs 3 numbers"),
         (GOOD_HEADER.replace("CHANNELS 6", "CHANNELS 5"), ":5", "CHANNELS says 5 but lists 6"),
         (GOOD_HEADER.replace("Zrotation", "Wrotation"), ":5", "unknown channel"),
@@ -160,3 +161,13 @@ Frame Time: 0.0083333
                                         (slice(15, 18), "yzx"))):
         assert np.allclose(m.rotations[:, j], quat.from_euler(vals[:, cols], order), atol=1e-12)
     assert np.allclose(m.positions[0, 3], [4, 5, 6]) and np.allclose(m.positions[1, 3], [0, 0, 0])
+
+
+def test_a_utf8_bom_is_read(tmp_path):
+    """Windows tools write a byte order mark before HIERARCHY."""
+    text = GOOD_HEADER + "Frames: 1\nFrame Time: 0.03\n0 0 0 0 0 0\n"
+    plain, bom = tmp_path / "plain.bvh", tmp_path / "bom.bvh"
+    plain.write_text(text)
+    bom.write_bytes(b"\xef\xbb\xbf" + text.encode())
+    a, b = read_bvh(plain), read_bvh(bom)
+    assert b.names == a.names == ["Hips"] and np.array_equal(a.rotations, b.rotations)

@@ -131,6 +131,42 @@ def test_a_map_may_name_only_some_joints(walk_file, tmp_path, caplog):
         JointMap.load(tmp_path / "none.yaml")
 
 
+
+def test_a_map_refuses_unknown_keys_and_joints_off_their_chain(walk_file, tmp_path):
+    """A misspelt key would silently do nothing; a partial map's joint must sit on its chain."""
+    for doc, what in (({"unit": 0.01, "joint": {"Neck": "X"}}, "unknown key 'unit' (did you mean 'unit_scale'?)"),
+                      ({"joint": {"Neck": "X"}}, "unknown key 'joint' (did you mean 'joints'?)"),
+                      ({"joints": {"Neck": {"sorce": "X"}}}, "joint Neck: unknown key 'sorce' (did you mean 'source'?)"),
+                      ({"up": "W"}, "up must be an axis")):
+        with pytest.raises(JointMapError) as e:
+            JointMap.from_dict(doc, "m.yaml")
+        assert str(e.value).startswith("m.yaml: ") and what in str(e.value) and "\n" not in str(e.value)
+    m = read_bvh(express(load_canonical(walk_file, builtin_map()), RIG["cmu_mb"], tmp_path / "cmu.bvh"))
+    with pytest.raises(JointMapError, match=r"^m.yaml: LeftLowerArm 'LeftForeArm' is not below LeftUpperArm "
+                                            r"'RightArm' in .*cmu.bvh$"):
+        retarget(m, JointMap.from_dict({"joints": {"LeftUpperArm": "RightArm"}}, "m.yaml"))
+
+
+def test_a_doubtful_unit_is_warned(wave_left_file, tmp_path, caplog):
+    """A child in inches looks like an adult in CMU units: the guess is warned, with the stature."""
+    from tracker_daemon.motion.retarget import CanonicalMotion
+
+    o = load_canonical(wave_left_file, builtin_map())
+    for s, unit, warned in ((1.0, 0.01, None), (0.64, 0.0254, "CMU units"), (0.62, 0.01, "centimetres")):
+        caplog.clear()
+        child = CanonicalMotion(o.rotations, o.root_positions * s, o.offsets * s, o.fps)
+        rig = Rig("u", MIXAMO, rest="apose", unit=unit)
+        path = express(child, rig, tmp_path / "child.bvh")
+        with caplog.at_level(logging.WARNING, logger="tracker_daemon.motion.retarget"):
+            load_canonical(path)
+        msgs = [r.getMessage() for r in caplog.records]
+        if warned is None:
+            assert not msgs
+        else:
+            (msg,) = msgs
+            assert msg.startswith(f"{path}: lengths read as {warned}") and " m tall" in msg, msg
+
+
 def _reported_mm(msg: str) -> float:
     return float(msg.split("world joints move by up to ")[1].split(" mm")[0])
 

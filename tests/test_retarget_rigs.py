@@ -150,3 +150,92 @@ def test_metrics_match_the_original_clip(rig, methods, wave_left_file, tmp_path)
         for metric, v in table.items():
             a, b = v["mean"], got.summary[method][metric]["mean"]
             assert abs(b - a) <= 0.05 * abs(a) + 1e-6, f"{rig} {method} {metric}: {b:.4f} vs {a:.4f}"
+
+
+# OptiTrack Motive: the side glued on as a capital (LUArm, RFArm), Hip/Ab for the trunk.
+OPTITRACK = _names(("LShoulder", "LUArm", "LFArm", "LHand", "LThigh", "LShin", "LFoot", "LToe"),
+                   ("Hip", "Ab", "Chest", "Neck", "Head"), "L", "R")
+# DAZ Genesis 8: each limb segment split into a Bend and a Twist joint (the canonical joint is the
+# first), the legs on a pelvis beside the spine (in the pelvis variant).
+DAZ = {**dict(zip(("Hips", "Spine", "Chest", "Neck", "Head"), ("hip", "abdomenLower", "chestUpper", "neckLower", "head"))),
+       **{S + p: s + n for s, S in (("l", "Left"), ("r", "Right")) for p, n in zip(LIMB, (
+           "Collar", "ShldrBend", "ForearmBend", "Hand", "ThighBend", "Shin", "Foot", "Toe"))}}
+_DAZ_EXTRAS = [Extra("abdomenUpper", "Chest", 0.33), Extra("chestLower", "Chest", 0.66), Extra("neckUpper", "Head", 0.5)] + [
+    Extra(s + n, S + c, at, "twist") for s, S in (("l", "Left"), ("r", "Right"))
+    for n, c, at in (("ShldrTwist", "LowerArm", 0.4), ("ForearmTwist", "Hand", 0.4), ("ThighTwist", "LowerLeg", 0.3))]
+NAMED_RIGS = [Rig("optitrack", OPTITRACK, unit=1.0, fps=120.0),
+              Rig("daz_g8", DAZ, _DAZ_EXTRAS),
+              Rig("daz_g8_pelvis", DAZ, _DAZ_EXTRAS, pelvis="pelvis")]
+
+
+@pytest.mark.parametrize("rig", NAMED_RIGS, ids=lambda r: r.name)
+def test_optitrack_and_daz_names_are_recognised(rig, wave_left_file, tmp_path):
+    from tracker_daemon.motion.bvh import read_bvh
+    from tracker_daemon.motion.humanoid import match_humanoid
+
+    orig = _original(wave_left_file)
+    path = express(orig, rig, tmp_path / f"{rig.name}.bvh")
+    m = read_bvh(path)
+    match = match_humanoid(m)
+    assert {n: m.names[match.source[i]] for i, n in enumerate(JOINT_NAMES)} == rig.names
+    got = load_canonical(path)
+    ref = resample(orig, rig.fps) if rig.fps else orig
+    assert np.abs(got.world()[0] - ref.world()[0]).max() < 1e-3
+
+
+@pytest.mark.parametrize("rig", ["cmu_3dsmax", "mixamo"])
+def test_a_clip_lying_down_is_not_stood_up(rig, wave_left_file, tmp_path, caplog):
+    """A standing rest pose says where up is, whatever the clip does; the disagreement is warned."""
+    import logging
+
+    from tracker_daemon.motion.retarget import CanonicalMotion
+
+    o = _original(wave_left_file)
+    rot = o.rotations.copy()
+    rot[:, 0] = quat.mul(quat.from_axis_angle(np.array([1.0, 0, 0]), np.radians(90))[None], rot[:, 0])
+    root = o.root_positions.copy()
+    root[:, 1] = 0.15
+    lying = CanonicalMotion(rot, root, o.offsets.copy(), o.fps)
+    r = RIG[rig]
+    path = express(lying, r, tmp_path / f"lying_{rig}.bvh")
+    with caplog.at_level(logging.WARNING, logger="tracker_daemon.motion.retarget"):
+        got = load_canonical(path)
+    ref = resample(lying, r.fps) if r.fps else lying
+    assert np.abs(got.world()[0] - ref.world()[0]).max() < 1e-3
+    (msg,) = [rec.getMessage() for rec in caplog.records if "off the rest pose's up" in rec.getMessage()]
+    assert str(path) in msg and 85 <= int(msg.split(" deg off")[0].split()[-1]) <= 95
+
+
+def test_a_full_map_stands_a_z_up_file_up(wave_left_file, tmp_path):
+    """A map with axes (as seen in the file) on a Z-up file: the up axis is found, or given by up:."""
+    import yaml
+
+    from tracker_daemon.motion.retarget import JointMap
+
+    orig = _original(wave_left_file)
+    r = RIG["cmu_asf"]
+    path = express(orig, r, tmp_path / "asf.bvh")
+    bandai = yaml.safe_load((Path(__file__).resolve().parents[1] / "tracker_daemon/motion/joint_maps/bandai.yaml").read_text())
+    doc = {"unit_scale": CMU_UNIT, "joints": {n: {"source": r.names[n], "axes": bandai["joints"][n]["axes"]}
+                                             for n in JOINT_NAMES}}
+    for up in (None, "Z"):
+        got = load_canonical(path, JointMap.from_dict({**doc, "up": up} if up else doc))
+        assert np.abs(got.world()[0] - orig.world()[0]).max() < 1e-3, up
+
+
+def test_a_mirrored_file_is_warned(wave_left_file, tmp_path, caplog):
+    import logging
+
+    from tracker_daemon.motion.bvh import read_bvh, write_bvh
+
+    m = read_bvh(express(_original(wave_left_file), RIG["mixamo"], tmp_path / "mx.bvh"))
+    M = np.array([-1.0, 1, 1])  # mirror x: a left-handed file
+    root = m.positions[:, 0] * M
+    write_bvh(tmp_path / "mirror.bvh", m.names, m.parents, m.offsets * M, m.rotations * np.array([1, 1, -1, -1.0]),
+              root, m.frame_time, end_sites={k: v * M for k, v in m.end_sites.items()})
+    with caplog.at_level(logging.WARNING, logger="tracker_daemon.motion.retarget"):
+        load_canonical(tmp_path / "mx.bvh")
+        assert not caplog.records
+        load_canonical(tmp_path / "mirror.bvh")
+    (rec,) = caplog.records
+    assert "mirror.bvh" in rec.getMessage() and "toes point backward" in rec.getMessage()

@@ -64,7 +64,7 @@ def _open_text(path: Path) -> str:
             data = path.read_bytes()
     except (OSError, EOFError) as e:  # truncated gzip stream, unreadable file
         raise BVHError(f"{path}: cannot read ({e})") from None
-    return data.decode("utf-8", errors="replace")
+    return data.decode("utf-8-sig", errors="replace")  # -sig: Windows tools write a BOM
 
 
 def read_bvh(path: str | Path) -> BVHMotion:
@@ -182,6 +182,8 @@ def parse_bvh(text: str, source: str = "<string>") -> BVHMotion:
         n_frames = int(toks[-1])
     except ValueError:
         raise fail(f"bad frame count {toks[-1]!r}", ln) from None
+    if n_frames <= 0:
+        raise fail("no frames", ln)
     ln, toks = next_tokens()
     if " ".join(toks[:2]).rstrip(":").lower() != "frame time" or len(toks) < 3:
         raise fail("expected 'Frame Time: dt'", ln)

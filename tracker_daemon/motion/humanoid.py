@@ -20,7 +20,7 @@ import numpy as np
 
 from tracker_daemon.kinematics.skeleton import JOINT_INDEX, JOINT_NAMES
 from tracker_daemon.motion.bvh import BVHMotion
-from tracker_daemon.motion.names import EXAMPLES, is_head, is_limb_word
+from tracker_daemon.motion.names import EXAMPLES, is_head, is_limb_word, is_segment_part, side_and_base
 
 SIDE_WORD = {"L": "left", "R": "right"}
 
@@ -164,6 +164,9 @@ class _Matcher:
         if chest in (ends["LeftHand"], ends["RightHand"]) or chest < 0:
             raise self.fail(f"the hands {self.m.names[ends['LeftHand']]} and {self.m.names[ends['RightHand']]} "
                             "are not on two arms")
+        if self.given.get("Hips") is None and not self.is_below(hips, chest) and self.lca(hips, chest) not in (hips, chest, -1):
+            # DAZ Genesis: the legs hang from a pelvis beside the spine, both under the hip.
+            hips = self.lca(hips, chest)
         if not self.is_below(hips, chest):
             raise self.fail(f"the arms (from {self.m.names[chest]}) are not above the hips "
                             f"({self.m.names[hips]}, where the legs meet)")
@@ -199,7 +202,14 @@ class _Matcher:
         if k is not None:
             return k
         named = [j for j in before if is_limb_word(self.m.names[j], role, side[0])]
-        return named[-1] if named else fallback
+        if not named:
+            return fallback
+        # A segment split in two (DAZ's lShldrBend, lShldrTwist) starts at its first joint.
+        i = before.index(named[-1])
+        while (i > 0 and is_segment_part(self.m.names[before[i]]) and before[i - 1] in named
+               and side_and_base(self.m.names[before[i - 1]]) == side_and_base(self.m.names[before[i]])):
+            i -= 1
+        return before[i]
 
     def arm(self, side: str, chest: int, hand: int) -> None:
         p = self.path(chest, hand)

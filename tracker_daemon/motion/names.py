@@ -11,7 +11,8 @@ after a ``LeftCollar``) still lands on the right joint.
 
 Rigs covered: Bandai Namco, CMU (MotionBuilder-friendly, 3ds Max-friendly and the original
 ASF names), Mixamo, LAFAN1/Ubisoft, Rokoko, Unity/VRM (and VRoid's ``J_Bip_*``), Blender
-Rigify, 3ds Max Biped, Unreal, MotionBuilder HumanIK, Biovision.
+Rigify, 3ds Max Biped, Unreal, MotionBuilder HumanIK, Biovision, OptiTrack Motive (``LUArm``: the side
+glued on as a capital), DAZ Genesis (``lShldrBend``, ``lShldrTwist``: a Bend/Twist/Roll suffix is dropped).
 """
 from __future__ import annotations
 
@@ -23,8 +24,8 @@ from functools import lru_cache
 # with a side is CMU's 3ds Max upper leg (the pelvis itself has no side).
 LIMB_WORDS: dict[str, tuple[str, ...]] = {
     "Shoulder": ("shoulder", "collar", "clavicle", "clav", "collarbone"),
-    "UpperArm": ("upperarm", "arm", "uparm", "humerus", "shoulder"),
-    "LowerArm": ("lowerarm", "forearm", "lowarm", "elbow", "radius"),
+    "UpperArm": ("upperarm", "arm", "uparm", "humerus", "shoulder", "uarm", "shldr"),
+    "LowerArm": ("lowerarm", "forearm", "lowarm", "elbow", "radius", "farm"),
     "Hand": ("hand", "wrist"),
     "UpperLeg": ("upperleg", "upleg", "thigh", "femur", "hip", "legupper"),
     "LowerLeg": ("lowerleg", "leg", "lowleg", "shin", "calf", "knee", "tibia", "leglower"),
@@ -48,6 +49,11 @@ _PREFIX = re.compile(r"^(def-|org-|mch-|j_bip_|bip0*1[ _]?|bip00[0-9][ _]?|mixam
 _TOKEN = re.compile(r"[A-Z]+(?![a-z])|[A-Z]?[a-z]+|[0-9]+")
 _SIDE = {"left": "L", "l": "L", "right": "R", "r": "R"}
 _CENTRE = {"c", "center", "centre", "mid", "m"}
+# OptiTrack Motive glues a capital side onto a capital word: LUArm, RFArm, LThigh. Only where the
+# rest has a lower-case letter (LUMBAR is no side).
+_GLUED_SIDE = re.compile(r"^([LR])(?=[A-Z][A-Za-z0-9]*[a-z])")
+# DAZ Genesis splits a limb segment into two joints: lShldrBend, lShldrTwist (one segment, "shldr").
+SEGMENT_PARTS = {"bend", "twist", "roll"}
 # CMU's ASF names glue the side on: lfemur, rhumerus, lhipjoint.
 _ASF = {"hipjoint", "femur", "tibia", "foot", "toes", "clavicle", "humerus", "radius", "wrist", "hand",
         "fingers", "thumb"}
@@ -58,8 +64,9 @@ def side_and_base(name: str) -> tuple[str | None, str]:
     """``(side, base)`` of a joint name; see the module docstring."""
     s = re.split(r"[:|]", name)[-1]
     s = _PREFIX.sub("", s, count=1)
-    tokens = _TOKEN.findall(s)
-    side = None
+    glued = _GLUED_SIDE.match(s)
+    tokens = _TOKEN.findall(s[1:] if glued else s)
+    side = glued.group(1) if glued else None
     rest = []
     for t in tokens:
         low = t.lower()
@@ -67,10 +74,18 @@ def side_and_base(name: str) -> tuple[str | None, str]:
             side = _SIDE[low]
         elif low not in _CENTRE or len(tokens) == 1:
             rest.append(low)
+    if len(rest) > 1 and rest[-1] in SEGMENT_PARTS:
+        rest.pop()
     base = "".join(rest)
     if side is None and len(base) > 1 and base[0] in "lr" and base[1:] in _ASF:
         side, base = base[0].upper(), base[1:]
     return side, base
+
+
+def is_segment_part(name: str) -> bool:
+    """Whether ``name`` ends in Bend/Twist/Roll (one of a limb segment's joints)."""
+    toks = _TOKEN.findall(re.split(r"[:|]", name)[-1])
+    return len(toks) > 1 and toks[-1].lower() in SEGMENT_PARTS
 
 
 def is_limb_word(name: str, role: str, side: str) -> bool:

@@ -66,6 +66,7 @@ class Alignment:
     world: np.ndarray | None  # turn of the file's world onto Y up (None: already Y up)
     rest_is_pose: bool  # the zero pose is a person: its geometry gave the twists
     doubts: list[str] = field(default_factory=list)  # twists the motion could not settle
+    up_off_deg: float | None = None  # a person's rest pose gave the up axis, the clip's hips were this far off
 
 
 def rest_positions(motion: BVHMotion, match: HumanoidMatch) -> np.ndarray:
@@ -77,16 +78,45 @@ def rest_positions(motion: BVHMotion, match: HumanoidMatch) -> np.ndarray:
     return x[match.source] + match.attach
 
 
-def detect_unit(rest: np.ndarray) -> tuple[float, str]:
-    """Metres per file unit from the body's size: spine plus leg about 1.25 m."""
+def _size(rest: np.ndarray) -> float:
+    """Spine plus leg, file units."""
     j = JI
     spine = sum(np.linalg.norm(rest[j[n]] - rest[PARENTS[j[n]]]) for n in ("Spine", "Chest", "Neck", "Head"))
     leg = sum(np.linalg.norm(rest[j[n]] - rest[PARENTS[j[n]]]) for n in ("LeftLowerLeg", "LeftFoot"))
-    size = spine + leg
+    return float(spine + leg)
+
+
+def detect_unit(rest: np.ndarray) -> tuple[float, str]:
+    """Metres per file unit from the body's size: spine plus leg about 1.25 m."""
+    size = _size(rest)
     if not size > 0:
         return 1.0, "metres"
     name, scale = min(UNITS, key=lambda u: abs(np.log(size * u[1] / 1.25)))
     return scale, name
+
+
+STATURE_PER_SIZE = 1.70 / 1.25  # a 1.70 m person has spine plus leg about 1.25 m
+STATURE_OK_M = (1.2, 2.1)  # a guessed unit giving a stature outside this is doubtful
+UNIT_TIE = float(np.log(1.3))  # two units whose sizes miss 1.25 m by factors this close fit about as well
+
+
+def unit_doubt(rest: np.ndarray, scale: float) -> str | None:
+    """Why the unit ``scale`` (from :func:`detect_unit`) may be wrong, or None: the stature it
+    gives is outside STATURE_OK_M, or another unit fits about as well (a child in inches
+    looks like an adult in CMU units)."""
+    size = _size(rest)
+    if not size > 0:
+        return None
+    tall = size * scale * STATURE_PER_SIZE
+    why = f"a body {tall:.2f} m tall"
+    miss = abs(np.log(size * scale / 1.25))
+    rivals = [(n, u) for n, u in UNITS if u != scale and abs(np.log(size * u / 1.25)) - miss < UNIT_TIE]
+    if rivals:
+        n, u = rivals[0]
+        return f"{why}; {n} fit about as well ({size * u * STATURE_PER_SIZE:.2f} m)"
+    if not STATURE_OK_M[0] <= tall <= STATURE_OK_M[1]:
+        return f"{why}, outside {STATURE_OK_M[0]}-{STATURE_OK_M[1]} m"
+    return None
 
 
 def rest_is_a_person(rest: np.ndarray) -> bool:
@@ -140,7 +170,8 @@ def align(rest: np.ndarray, pos: np.ndarray, rot: np.ndarray) -> Alignment:
             q = base  # forearms, shins: their parent's axes
         T[name] = _snapped(q)
     tpose = np.stack([T[n] for n in JOINT_NAMES])
-    return Alignment(tpose=tpose, world=_world_up(tpose, rot, person), rest_is_pose=person, doubts=doubts)
+    world, off = world_up(tpose, rot, person)
+    return Alignment(tpose=tpose, world=world, rest_is_pose=person, doubts=doubts, up_off_deg=off)
 
 
 # ---------------------------------------------------------------------------- pieces
@@ -277,16 +308,33 @@ def _quarter_turn(name: str, parent: str, base: np.ndarray, a: np.ndarray, rot: 
     return quat.mul(_quarters(tuple(a))[k % 4], base)
 
 
-def _world_up(tpose: np.ndarray, rot: np.ndarray, person: bool) -> np.ndarray | None:
-    """The turn that stands the file's world up (Y), from where the hips' up points over the clip
-    (the zero pose's up when the clip does not say, for a rest pose that is a person)."""
+UP_WARN_DEG = 45.0  # a person's rest pose: the clip's hips this far off its up get a warning
+
+
+def world_up(tpose: np.ndarray, rot: np.ndarray, person: bool) -> tuple[np.ndarray | None, float | None]:
+    """The turn that stands the file's world up (Y) (None: already Y up), and for a rest pose that
+    is a person the angle by which the clip's mean hips' up misses its up when over UP_WARN_DEG.
+
+    A rest pose that is a person stands up in the file's world: its up is trusted (a clip of
+    someone lying down, crawling or doing push-ups must not be stood up). Otherwise the up
+    comes from where the hips' up points over the clip."""
     up_local = quat.rotate(quat.conj(tpose[JI["Hips"]]), Y)
     m = quat.rotate(rot[:, JI["Hips"]], np.broadcast_to(up_local, rot.shape[:-2] + (3,))).mean(axis=0)
-    if np.linalg.norm(m) < 0.5:
-        if not person:
-            return None
+    off = None
+    if person:
+        if np.linalg.norm(m) >= 0.5:
+            angle = float(np.degrees(np.arccos(np.clip(_unit(m) @ _unit(up_local), -1.0, 1.0))))
+            off = angle if angle > UP_WARN_DEG else None
         m = up_local  # the zero pose's frames are the file's world
-    axis = axes.snap_direction(_unit(m), 30.0)
+    elif np.linalg.norm(m) < 0.5:
+        return None, None
+    return up_turn(_unit(m)), off
+
+
+def up_turn(up: np.ndarray) -> np.ndarray | None:
+    """The signed axis permutation turning ``up`` (within 30 degrees of an axis) onto +Y; None
+    for +Y or a direction near no axis."""
+    axis = axes.snap_direction(_unit(np.asarray(up, dtype=float)), 30.0)
     if np.allclose(axis, Y) or not np.isclose(np.abs(axis).max(), 1.0):
         return None
     return axes.rotation(axes.spec_of(_matrix(_between(axis, Y)), 1.0))

@@ -8,13 +8,15 @@ unchanged, every frame, while the canonical zero-rotation pose becomes the T-pos
 By default (no joint map, or a map that gives no ``axes``) everything is found from the file:
 the joints by name and hierarchy (:mod:`tracker_daemon.motion.humanoid`), ``G_T`` from the
 skeleton's geometry (:mod:`tracker_daemon.motion.rest_pose`), the unit from the body's size,
-the up axis from the motion. A joint map may name any joint and the unit; a full map
-(``joint_maps/bandai.yaml``: every joint with its ``axes``) is used exactly as written.
+the up axis from a standing rest pose or the motion. A joint map may name any joint, the unit and
+the up axis; a full map (``joint_maps/bandai.yaml``: every joint with its ``axes``) is used as written
+(only a file whose up is not Y is stood up).
 Source joints between two canonical ones are folded into the canonical parent; where their
 turning makes that inexact, one warning names them and the error in millimetres.
 """
 from __future__ import annotations
 
+import difflib
 import logging
 from dataclasses import dataclass
 from importlib import resources
@@ -28,12 +30,15 @@ from tracker_daemon.kinematics import fk, quat
 from tracker_daemon.kinematics.skeleton import JOINT_NAMES, PARENTS
 from tracker_daemon.motion import axes
 from tracker_daemon.motion.bvh import BVHMotion, read_bvh
-from tracker_daemon.motion.humanoid import SkeletonError, match_humanoid
+from tracker_daemon.motion.humanoid import HumanoidMatch, SkeletonError, match_humanoid
 from tracker_daemon.motion.rest_pose import (
     Alignment,
     align,
     detect_unit,
+    rest_is_a_person,
     rest_positions,
+    unit_doubt,
+    up_turn,
 )
 
 log = logging.getLogger(__name__)
@@ -44,6 +49,20 @@ _warned: set[str] = set()  # warnings already given (once per process, not per f
 
 class JointMapError(ValueError):
     pass
+
+
+MAP_KEYS = ("name", "unit_scale", "up", "joints")
+JOINT_KEYS = ("source", "axes")
+UP_AXES = {f"{s}{a}": v * (1.0 if s != "-" else -1.0) for a, v in zip("XYZ", np.eye(3)) for s in ("", "+", "-")}
+
+
+def _refuse_unknown(keys, known: tuple[str, ...], where: str) -> None:
+    """A misspelt key would silently change nothing: refuse it, with the nearest known one."""
+    for k in keys:
+        if k not in known:
+            near = difflib.get_close_matches(str(k), known, n=1, cutoff=0.5)
+            hint = f" (did you mean {near[0]!r}?)" if near else f" (known: {', '.join(known)})"
+            raise JointMapError(f"{where}: unknown key {k!r}{hint}")
 
 
 @dataclass
@@ -57,6 +76,7 @@ class JointMap:
     source_names: dict[str, str]
     tpose_rotations: dict[str, np.ndarray]
     source: str = ""
+    up: np.ndarray | None = None  # the file's up axis (``up: Z``); None: found from the file
 
     @property
     def automatic(self) -> bool:
@@ -80,6 +100,7 @@ class JointMap:
     def from_dict(cls, doc: dict, source: str = "<dict>") -> "JointMap":
         if not isinstance(doc, dict) or not isinstance(doc.get("joints") or {}, dict):
             raise JointMapError(f"{source}: a joint map is a table with a 'joints' table")
+        _refuse_unknown(doc, MAP_KEYS, source)
         joints = doc.get("joints") or {}
         unknown = [str(n) for n in joints if n not in JOINT_NAMES]
         if unknown:
@@ -93,6 +114,8 @@ class JointMap:
         for n, entry in joints.items():
             if isinstance(entry, str):
                 entry = {"source": entry}
+            if isinstance(entry, dict):
+                _refuse_unknown(entry, JOINT_KEYS, f"{source}: joint {n}")
             if not isinstance(entry, dict) or not entry.get("source"):
                 raise JointMapError(f"{source}: joint {n}: give the source joint's name ('{n}: NAME' or source: NAME)")
             names[n] = str(entry["source"])
@@ -101,12 +124,16 @@ class JointMap:
         scale = doc.get("unit_scale")
         if scale is not None and not (isinstance(scale, (int, float)) and scale > 0):
             raise JointMapError(f"{source}: unit_scale must be a positive number (metres per file unit), found {scale!r}")
+        up = doc.get("up")
+        if up is not None and str(up).upper() not in UP_AXES:
+            raise JointMapError(f"{source}: up must be an axis such as Y, Z or -Z (the file's up), found {up!r}")
         return cls(
             name=str(doc.get("name", Path(source).stem)),
             unit_scale=float(scale) if scale is not None else (1.0 if with_axes else None),
             source_names=names,
             tpose_rotations=rots,
             source=source,
+            up=UP_AXES[str(up).upper()].copy() if up is not None else None,
         )
 
 
@@ -166,24 +193,91 @@ def retarget(motion: BVHMotion, joint_map: JointMap | None = None) -> CanonicalM
                 )
         g_pos, g_rot = _source_world(motion, src, None, jm.unit_scale)
         g_t = np.stack([jm.tpose_rotations[n] for n in JOINT_NAMES])
-        return _canonical(motion, src, g_pos, g_rot, g_t, None, None)
+        world, g_t = _full_map_up(motion, src, g_pos, g_rot, g_t, jm)
+        return _canonical(motion, src, g_pos, g_rot, g_t, world, None)
     match = match_humanoid(motion, jm.source_names, jm.source)
+    _check_chain(motion, match.source, match.virtual, jm)
     rest = rest_positions(motion, match)
     if jm.unit_scale is None:
         scale, unit = detect_unit(rest)
-        _once(f"unit {unit} {motion.names}", logging.INFO, "%s: lengths read as %s (set unit_scale in a joint map "
-              "to change)", motion.source, unit)
+        doubt = unit_doubt(rest, scale)
+        if doubt:
+            log.warning("%s: lengths read as %s, which gives %s: set unit_scale in a joint map if that is wrong",
+                        motion.source, unit, doubt)
+        else:
+            _once(f"unit {unit} {motion.names}", logging.INFO, "%s: lengths read as %s (set unit_scale in a joint map "
+                  "to change)", motion.source, unit)
     else:
         scale = jm.unit_scale
     g_pos, g_rot = _source_world(motion, match.source, match.attach, scale)
     al = align(rest, g_pos, g_rot)
     _report(motion, match, al)
-    return _canonical(motion, match.source, g_pos, g_rot, al.tpose, al.world, (al.tpose, rest))
+    if jm.up is not None:
+        world = up_turn(jm.up)
+    else:
+        world = al.world
+        _warn_up(motion, al.up_off_deg)
+    out = _canonical(motion, match.source, g_pos, g_rot, al.tpose, world, (al.tpose, rest))
+    _warn_mirrored(out)
+    return out
 
 
 def load_canonical(path: str | Path, joint_map: JointMap | None = None) -> CanonicalMotion:
     """Read a BVH file and retarget it (automatically without a map)."""
     return retarget(read_bvh(path), joint_map)
+
+
+def _full_map_up(motion: BVHMotion, src: np.ndarray, g_pos: np.ndarray, g_rot: np.ndarray, g_t: np.ndarray,
+                 jm: JointMap) -> tuple[np.ndarray | None, np.ndarray]:
+    """A full map's turn of the file's world onto Y up, and its T-pose rotations in the canonical
+    world. The up: the map's ``up``, else a standing rest pose's, else where the head is above the
+    hips over the clip. Axes may be written as seen in a Z-up file: then the hips' axes put its up
+    along Y, and they are turned with the world."""
+    if jm.up is not None:
+        world = up_turn(jm.up)
+    else:
+        rest = rest_positions(motion, HumanoidMatch(source=src, attach=np.zeros((len(JOINT_NAMES), 3))))
+        h, hips = JOINT_NAMES.index("Head"), JOINT_NAMES.index("Hips")
+        up = rest[h] - rest[hips] if rest_is_a_person(rest) else (g_pos[:, h] - g_pos[:, hips]).mean(axis=0)
+        world = up_turn(up)
+    if world is None:
+        return None, g_t
+    hips_up = _unit(quat.rotate(g_rot[:, 0], quat.rotate(quat.conj(g_t[0]), np.array([0.0, 1.0, 0.0]))).mean(axis=0))
+    if hips_up @ quat.rotate(quat.conj(world), np.array([0.0, 1.0, 0.0])) < np.cos(np.radians(45.0)):
+        g_t = quat.mul(world[None], g_t)
+    return world, g_t
+
+
+def _warn_mirrored(m: CanonicalMotion) -> None:
+    """A mirrored (left-handed) file keeps left as left and up as up, so the feet end up pointing
+    backward: say so (the retargeting cannot tell it from a person walking backward on their heels)."""
+    step = max(1, m.n_frames // 64)
+    pos, rot = fk.forward_kinematics(m.rotations[::step], m.root_positions[::step], m.offsets, PARENTS)
+    toes = [JOINT_NAMES.index(s + "Toes") for s in ("Left", "Right")]
+    feet = [JOINT_NAMES.index(s + "Foot") for s in ("Left", "Right")]
+    fwd = np.median(quat.rotate(quat.conj(rot[:, :1]), pos[:, toes] - pos[:, feet])[..., 2], axis=0)
+    if np.all(fwd < 0):
+        log.warning("%s: the toes point backward from the hips: a mirrored (left-handed) file? "
+                    "Mirror it in the exporter, or check the joint names' sides", m.source)
+
+
+def _warn_up(motion: BVHMotion, off_deg: float | None) -> None:
+    if off_deg is not None:
+        log.warning("%s: the clip's hips are %.0f deg off the rest pose's up on average (lying down, crawling?): "
+                    "kept the rest pose's up; set up: in a joint map if the file's up is another axis",
+                    motion.source, off_deg)
+
+
+def _check_chain(motion: BVHMotion, src: np.ndarray, virtual: tuple[str, ...], jm: JointMap) -> None:
+    """Each canonical joint's source below its canonical parent's (a joint map may name one off
+    its chain); a joint the rig lacks sits on its parent's source."""
+    for j, p in enumerate(PARENTS):
+        if p < 0 or _is_ancestor(motion.parents, src[p], src[j]) or (src[p] == src[j] and JOINT_NAMES[j] in virtual):
+            continue
+        mapped = [n for n in (JOINT_NAMES[j], JOINT_NAMES[p]) if n in jm.source_names]
+        where = f"{jm.source}: " if mapped else ""
+        raise JointMapError(f"{where}{JOINT_NAMES[j]} {motion.names[src[j]]!r} is not below {JOINT_NAMES[p]} "
+                            f"{motion.names[src[p]]!r} in {motion.source}")
 
 
 # ---------------------------------------------------------------------------- the core
