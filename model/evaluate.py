@@ -342,7 +342,9 @@ def _phases_of(methods: dict[str, Method], asked: int | None) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="sparseposer-eval", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="sparseposer-eval", description=__doc__.split("\n\n")[0],
+                                epilog="sparseposer-eval --logs LOG... scores the daemon's own chain on synthesized pose "
+                                       "logs instead (model/eval_logs.py; sparseposer-eval --logs -h lists its options)")
     p.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="checkpoint directory/.pt or .onnx (default: model/default/)")
     p.add_argument("--data", nargs="+", default=None,
                    help="BVH files, directories or globs (default: the validation files of the model's split of the "

@@ -270,7 +270,8 @@ def test_the_view_process_ends_with_a_daemon_killed_outright(tmp_path):
             "v = start_view(port=0)\n"
             "print(v.port, flush=True)\n"
             "time.sleep(600)\n")
-    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
+    # (stderr: its resource tracker, orphaned with it, says it cleaned up the view's shared memory)
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
                             cwd=str(Path(__file__).resolve().parents[1]))
     try:
         port = int(proc.stdout.readline())
