@@ -165,6 +165,24 @@ def test_fake_serial_not_yet_available_is_asked_again(caplog):
                for r in caplog.records)
 
 
+def test_a_device_at_a_reused_index_gets_its_own_no_serial_warning(caplog):
+    """The warning's once-key was cleared only when a serial came: a device that never got one, then another
+    connected at its index without one either, was met in silence."""
+    vr, b, now = _setup()
+    vr.devices[6].serial_not_yet = 1000
+    b.open()
+    with caplog.at_level(logging.WARNING, logger="tracker_daemon.backends.openvr_backend"):
+        b.poll()
+        vr.disconnect(6)
+        now[0] = 0.1
+        b.poll()
+        vr.connect(6, fo.FakeDevice("GenericTracker", "LHR-TRK00002", serial_not_yet=1000))
+        now[0] = 0.2
+        assert next(d for d in b.poll().devices if d.index == 6).serial == ""
+    warnings = [r.getMessage() for r in caplog.records if "no serial yet" in r.getMessage()]
+    assert len(warnings) == 2, warnings
+
+
 def test_a_foot_tracker_whose_serial_comes_late_gets_its_role():
     """The reviewer's case: the left foot's serial is not yet available on the first read. Until it is,
     the calibration matches nothing to the foot; once it is, the foot is found and tracked."""

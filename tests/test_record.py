@@ -165,3 +165,62 @@ def test_defer_signals_holds_a_ctrl_c_until_the_block_ends():
         assert got == ["finished", "SIGINT"] and signal.getsignal(signal.SIGINT) is handler
     finally:
         signal.signal(signal.SIGINT, old)
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGHUP"), reason="SIGHUP is POSIX's")
+def test_a_closing_terminal_stops_once_and_nohup_is_kept():
+    """A closing terminal sends SIGHUP more than once: the second was taken for an impatient second Ctrl+C
+    (KeyboardInterrupt, the statistics and the BVH unwritten). And under nohup (SIGHUP ignored) the daemon
+    must not start stopping when the terminal closes."""
+    from tracker_daemon.app.session import SignalStop
+
+    stops: list[int] = []
+    old = signal.signal(signal.SIGHUP, signal.SIG_DFL)
+    try:
+        try:
+            with SignalStop(lambda: stops.append(1)) as s:
+                signal.raise_signal(signal.SIGHUP)
+                signal.raise_signal(signal.SIGHUP)
+                signal.raise_signal(signal.SIGTERM)
+                time.sleep(0.01)
+        except KeyboardInterrupt:
+            pytest.fail("a repeated SIGHUP or SIGTERM was taken for a second Ctrl+C")
+        assert s.received == "SIGHUP" and stops == [1]
+        with pytest.raises(KeyboardInterrupt):  # a second Ctrl+C still means now
+            with SignalStop(lambda: None):
+                signal.raise_signal(signal.SIGINT)
+                signal.raise_signal(signal.SIGINT)
+                time.sleep(0.01)
+        signal.signal(signal.SIGHUP, signal.SIG_IGN)  # nohup
+        with SignalStop(lambda: stops.append(2)):
+            assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
+            signal.raise_signal(signal.SIGHUP)
+        assert stops == [1]
+    finally:
+        signal.signal(signal.SIGHUP, old)
+
+
+def test_a_ctrl_c_held_through_a_failed_finish_does_not_hide_the_failure():
+    """A second Ctrl+C held while a finish failed was delivered as KeyboardInterrupt in place of the failure:
+    `record` then said it wrote the log while the old file stood and the recording sat in its .partial."""
+    from tracker_daemon.files.atomic import DeferSignals
+
+    def stop_now(signum, frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGINT, stop_now)
+    try:
+        try:
+            with pytest.raises(PermissionError):
+                with DeferSignals("x"):
+                    signal.raise_signal(signal.SIGINT)
+                    time.sleep(0.01)
+                    raise PermissionError(13, "the target is open in another program")
+        except KeyboardInterrupt:
+            pytest.fail("the held Ctrl+C went up in place of the finish's failure")
+        with pytest.raises(KeyboardInterrupt):  # a finish that worked: the Ctrl+C is delivered
+            with DeferSignals("x"):
+                signal.raise_signal(signal.SIGINT)
+                time.sleep(0.01)
+    finally:
+        signal.signal(signal.SIGINT, old)

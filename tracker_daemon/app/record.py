@@ -100,7 +100,7 @@ def _finish(w: PoseLogWriter, out: str | Path) -> None:
     try:
         w.close()
     except KeyboardInterrupt:  # a Ctrl+C while the file was finished, held until it was safe: it was stopping anyway
-        if not w.tmp.exists() and not Path(out).is_file():
+        if not w.committed:
             raise
     except OSError as e:
         why = (w.error or e).strerror or w.error or e

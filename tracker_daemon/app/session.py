@@ -235,9 +235,14 @@ class SignalStop:
         self._console: tuple[Any, Any] | None = None  # (kernel32, the registered routine) on Windows
 
     def _handler(self, signum: int, _frame: Any) -> None:
-        if self.received is not None:  # a second Ctrl+C: stop now
-            raise KeyboardInterrupt
-        self.received = signal.Signals(signum).name
+        name = signal.Signals(signum).name
+        if self.received is not None:
+            if name in ("SIGINT", "SIGBREAK"):  # a second Ctrl+C: stop now
+                raise KeyboardInterrupt
+            return  # a SIGTERM or SIGHUP again (a closing terminal sends more than one): stopping already
+        self.received = name
+        if name == "SIGHUP":
+            _leave_the_terminal()
         self.stop()
 
     def console_event(self, event: int) -> bool:
@@ -260,7 +265,8 @@ class SignalStop:
         sigs = [signal.SIGINT, signal.SIGTERM]
         if hasattr(signal, "SIGBREAK"):
             sigs.append(signal.SIGBREAK)  # type: ignore[attr-defined]
-        if hasattr(signal, "SIGHUP"):  # POSIX: the terminal closed (by default it ends the process, files unwritten)
+        # POSIX: the terminal closed (by default it ends the process, files unwritten); not under nohup
+        if hasattr(signal, "SIGHUP") and signal.getsignal(signal.SIGHUP) is not signal.SIG_IGN:
             sigs.append(signal.SIGHUP)
         for s in sigs:
             try:
@@ -298,6 +304,22 @@ class SignalStop:
             except (ValueError, OSError):
                 pass
         self._old.clear()
+
+
+def _leave_the_terminal() -> None:
+    """After SIGHUP: what still goes to the closed terminal goes nowhere instead (a write there fails with EIO,
+    and the summary printed before ``--stats-json`` would end the finish). Redirected output stays."""
+    try:
+        null = os.open(os.devnull, os.O_WRONLY)
+    except OSError:
+        return
+    for fd in (1, 2):
+        try:
+            if os.isatty(fd):
+                os.dup2(null, fd)
+        except OSError:
+            pass
+    os.close(null)
 
 
 def finish(daemon: Daemon, cfg: DaemonConfig, recorder: BVHRecorder | None, extra: dict | None = None,

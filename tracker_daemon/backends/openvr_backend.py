@@ -291,6 +291,7 @@ class OpenVRBackend:
                 quit_requested = True
             elif et in (activated, updated):
                 self._info.pop(idx, None)  # read class, serial and role again
+                self._warned.discard(f"serial{idx}")  # (the device there now gets its own "no serial yet")
                 log.info("device %d %s", idx, "connected" if et == activated else "updated")
             elif et == deactivated:
                 # Keep what we know: the device stays in the frames with connected=False.

@@ -436,6 +436,7 @@ class PoseLogWriter:
         self.frames_written = 0
         self.flush_s = flush_s
         self.error: OSError | None = None  # the first write that failed
+        self.committed = False  # close() renamed the file into place
         compress = self.path.name.endswith(".gz") if compress is None else compress
         # (gzip written here, not by GzipFile: a sync point must be known to cut a damaged stream back to)
         self._z = zlib.compressobj(compresslevel, zlib.DEFLATED, -zlib.MAX_WBITS) if compress else None
@@ -536,7 +537,9 @@ class PoseLogWriter:
                 else:
                     out.discard()
                 raise
-            return out.commit()
+            path = out.commit()
+            self.committed = True  # (a Ctrl+C held meanwhile is delivered when this block ends)
+            return path
 
     def _salvage(self) -> None:
         """After a failed write: cut the file back to the last sync point, write as many of the lines

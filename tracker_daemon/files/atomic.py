@@ -149,6 +149,8 @@ class DeferSignals:
     def __enter__(self) -> "DeferSignals":
         if threading.current_thread() is threading.main_thread():
             for s in DEFERRED_SIGNALS:
+                if signal.getsignal(s) is None:  # a handler set from C (an embedding program): not ours to hold
+                    continue
                 try:
                     self._old[s] = signal.signal(s, self._hold)
                 except (ValueError, OSError):
@@ -162,13 +164,18 @@ class DeferSignals:
             except (ValueError, OSError, TypeError):  # (None: a handler not set from Python)
                 pass
         held, self._held = self._held, []
+        old_handlers, self._old = self._old, {}
         for s in dict.fromkeys(held):  # each signal once, to the handler it was meant for
-            old = self._old.get(s)
+            old = old_handlers.get(s)
             if callable(old):
-                old(s, None)
+                try:
+                    old(s, None)
+                except KeyboardInterrupt:
+                    if exc and exc[0] is not None:  # the finish failed: that error, not "stop now", goes up
+                        continue
+                    raise
             elif old == signal.SIG_DFL:
                 signal.raise_signal(s)
-        self._old.clear()
 
 
 def _check_target(path: Path) -> None:
