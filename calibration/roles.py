@@ -22,6 +22,7 @@ CALIBRATION_ORDER: tuple[Role, ...] = (
     Role.HEAD, Role.LEFT_HAND, Role.RIGHT_HAND, Role.HIPS, Role.LEFT_FOOT, Role.RIGHT_FOOT,
 )
 _HANDS = (Role.LEFT_HAND, Role.RIGHT_HAND)
+FOOT_REACH_M = 0.8  # a foot tracker in a T-pose is this close to the headset's vertical line, at most
 _FEET = (Role.LEFT_FOOT, Role.RIGHT_FOOT)
 
 
@@ -198,11 +199,16 @@ def assign_roles(devices: dict[str, DevicePose], overrides: dict[str, str] | Non
     def off_axis(d: DevicePose) -> float:  # horizontal distance from the headset's vertical line
         return float(np.linalg.norm((d.position - hmd.position)[[0, 2]]))
 
-    # The feet: the lowest trackers, of those on the floor (below 0.3 h) the ones nearest the
-    # body, so that a spare tracker lying in the room is not taken for a foot.
+    # The feet: of the trackers low down (below 0.3 h), those within a step of the body (not a spare
+    # lying in the room), and of those the lowest on each side of it (not a shin or knee tracker).
     trackers.sort(key=lambda d: d.position[1])
-    floor = sorted((d for d in trackers if d.position[1] < 0.3 * h), key=off_axis)
-    feet = floor[: len(need_feet)]
+    floor = [d for d in trackers if d.position[1] < 0.3 * h]
+    floor = [d for d in floor if off_axis(d) < FOOT_REACH_M] or sorted(floor, key=off_axis)
+    sides = ([d for d in floor if side(d) > 0], [d for d in floor if side(d) <= 0])
+    if len(need_feet) == 2 and all(sides):
+        feet = [min(sides[0], key=lambda d: d.position[1]), min(sides[1], key=lambda d: d.position[1])]
+    else:
+        feet = floor[: len(need_feet)]
     if len(feet) < len(need_feet):  # (too few on the floor: the lowest; the T-pose check says what is wrong)
         feet += [d for d in trackers if d not in feet][: len(need_feet) - len(feet)]
     rest = [d for d in trackers if d not in feet]

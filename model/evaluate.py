@@ -380,7 +380,13 @@ def _eval_files(args) -> tuple[list[Path], str]:
         if args.val_styles:
             raise ValueError("--val-styles needs --split style")
         return list_bvh_files(args.data), ""
-    own_kind, own_styles, own_hash = model_training(args.model)
+    learned = any(n.strip() not in ("", "ik") for n in args.method.split(","))
+    # The model is read only where it matters: for its split, or to check the split against its training files
+    # (an IK-only run on a given split needs no model, nor torch).
+    if learned or not args.split or (args.split == "style" and not args.val_styles):
+        own_kind, own_styles, own_hash = model_training(args.model)
+    else:
+        own_kind, own_styles, own_hash = args.split, DEFAULT_VAL_STYLES, ""
     kind, styles = (args.split, None) if args.split else (own_kind, own_styles)
     if args.val_styles:
         if kind != "style":
@@ -391,7 +397,6 @@ def _eval_files(args) -> tuple[list[Path], str]:
     split = make_split(list_bvh_files(args.data or DEFAULT_DATA), kind, styles)
     if kind == "style" and split.missing:
         log.warning("held-out styles with no file in the data: %s", ", ".join(split.missing))
-    learned = any(n.strip() not in ("", "ik") for n in args.method.split(","))
     if learned and own_hash and split_hash(split.train) != own_hash:  # its numbers would not be held out
         log.warning("%s was trained on other files than this split's training part (split %s, these give %s): "
                     "some of these validation files may be in its training data; pass the split it was trained "

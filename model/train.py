@@ -112,7 +112,8 @@ def _fail(msg: str) -> int:
 
 
 def _total(raw: dict, key: str, flag: str, given, per_unit: float):
-    """A resumed run's --max-steps or --time-budget (``per_unit`` of ``raw[key]`` a unit of the flag)."""
+    """A resumed run's --max-steps or --time-budget (``per_unit`` of ``raw[key]`` a unit of the flag): the one
+    given, else the checkpoint's (a run that reaches it trains nothing, and says so)."""
     if key not in raw:  # a checkpoint from before they were saved
         return given
     was = raw[key]
@@ -261,6 +262,8 @@ def _run(args, dd: distributed.Dist) -> int:
         bad_file = first_line(e).strip("'\"")  # (a KeyError's text comes quoted)
     if dd.main:
         distributed.barrier(dd)  # reached on failure too: the others then fail on the same file
+    # (only rank 0 reads the validation files: its failure is everyone's)
+    bad_file = distributed.broadcast(bad_file, dd) or bad_file
     if bad_file:
         return _fail(bad_file)
     K = max(1, cfg.temporal_frames)
@@ -436,6 +439,11 @@ def _run(args, dd: distributed.Dist) -> int:
         finally:
             batches.close()
             prog.done()
+        trained = step > (loaded.step if loaded else 0) or not loaded  # (a resume at its totals trains nothing)
+        if not trained:
+            log.info("nothing to train: the run is at its totals (step %d); give a larger --max-steps or "
+                     "--time-budget to go on", step)
+            val_batches = []  # (its last validation is in log.csv already)
         if acc_n and dd.main:
             row = {k: v / acc_n for k, v in acc.items()}
             append_log(log_path, {"step": step, "elapsed_s": f"{elapsed:.1f}", "split": "train",

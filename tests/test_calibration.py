@@ -417,7 +417,11 @@ def test_misassigned_or_misplaced_devices_are_refused_or_found(frames0, synth_lo
                                 res.roles["RightFoot"].serial, "LHR-KNEE-R", np.array([0.0, 0.4, 0.05]))
     spare = _with_extra_tracker(frames, res.roles["LeftFoot"].serial, "LHR-SPARE",
                                 2.0 * left + np.array([0.0, -0.05, 0.0]))
-    for extra, names in ((chest, "LHR-CHEST"), (knees, "LHR-KNEE-L, LHR-KNEE-R"), (spare, "LHR-SPARE")):
+    shins = _with_extra_tracker(_with_extra_tracker(frames, res.roles["LeftFoot"].serial, "LHR-SHIN-L",
+                                                    np.array([0.0, 0.3, 0.02])),
+                                res.roles["RightFoot"].serial, "LHR-SHIN-R", np.array([0.0, 0.3, 0.02]))
+    for extra, names in ((chest, "LHR-CHEST"), (knees, "LHR-KNEE-L, LHR-KNEE-R"), (spare, "LHR-SPARE"),
+                         (shins, "LHR-SHIN-L, LHR-SHIN-R")):
         got = calibrate(extra)
         assert {r: d.serial for r, d in got.roles.items()} == {r: d.serial for r, d in res.roles.items()}, names
         assert any("ignoring" in w for w in got.warnings), got.warnings

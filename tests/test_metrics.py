@@ -174,6 +174,15 @@ def test_an_export_knows_its_split_and_another_split_is_said_to_overlap_its_trai
     assert f"was trained on other files than this split's training part (split {shash}" in caplog.text
 
 
+def test_the_ik_baseline_on_a_given_split_does_not_read_the_model(bundled_data_dir, tmp_path):
+    """Reading the model for its training files, eval once failed an IK-only run on an unreadable (or old, or
+    torch-less) model it never needed."""
+    bad = tmp_path / "not_a_model.onnx"
+    bad.write_bytes(b"not an onnx file")
+    assert eval_main(["--method", "ik", "--data", str(bundled_data_dir), "--split", "random", "--model", str(bad),
+                      "--max-files", "1"]) == 0
+
+
 def test_the_reach_method_is_the_learned_one_with_its_end_effectors_on_the_input(walk_file, tmp_path):
     """``--method reach``: what the daemon streams on mocap input (the shipped model, then the reach step):
     the end effectors land on the sparse input's joints; the paper's ``learned`` leaves them near."""

@@ -353,3 +353,12 @@ def test_train_reads_cmu_files_without_a_map(bundled_data_dir, tmp_path):
 
     assert load_checkpoint(tmp_path / "run").step == 2  # it trained on them, not merely made the folder
 
+
+
+def test_an_all_capitals_side_word_is_still_a_side():
+    """The glued-side rule for OptiTrack (LUArm) once read LEFTArm as side L, base 'eftarm': no left foot."""
+    from tracker_daemon.motion.names import side_and_base
+
+    assert side_and_base("LEFTArm") == ("L", "arm") and side_and_base("RIGHTHand") == ("R", "hand")
+    assert side_and_base("LUArm") == ("L", "uarm") and side_and_base("RFArm") == ("R", "farm")
+    assert side_and_base("LThigh") == ("L", "thigh") and side_and_base("LUMBAR") == (None, "lumbar")

@@ -206,8 +206,12 @@ def test_a_clip_lying_down_is_not_stood_up(rig, wave_left_file, tmp_path, caplog
     assert str(path) in msg and 85 <= int(msg.split(" deg off")[0].split()[-1]) <= 95
 
 
-def test_a_full_map_stands_a_z_up_file_up(wave_left_file, tmp_path):
-    """A map with axes (as seen in the file) on a Z-up file: the up axis is found, or given by up:."""
+def test_a_full_map_stands_a_z_up_file_up_with_up_and_says_so_without(wave_left_file, tmp_path, caplog):
+    """A map with axes (as seen in the file) on a Z-up file, whose rest pose is no standing person: ``up: Z``
+    stands it up. Without it the file's Y is kept, as BVH has it (a Y-up clip lying down must stay lying,
+    and the two cannot be told apart), and a warning says to set ``up:``."""
+    import logging
+
     import yaml
 
     from tracker_daemon.motion.retarget import JointMap
@@ -218,9 +222,37 @@ def test_a_full_map_stands_a_z_up_file_up(wave_left_file, tmp_path):
     bandai = yaml.safe_load((Path(__file__).resolve().parents[1] / "tracker_daemon/motion/joint_maps/bandai.yaml").read_text())
     doc = {"unit_scale": CMU_UNIT, "joints": {n: {"source": r.names[n], "axes": bandai["joints"][n]["axes"]}
                                              for n in JOINT_NAMES}}
-    for up in (None, "Z"):
-        got = load_canonical(path, JointMap.from_dict({**doc, "up": up} if up else doc))
-        assert np.abs(got.world()[0] - orig.world()[0]).max() < 1e-3, up
+    got = load_canonical(path, JointMap.from_dict({**doc, "up": "Z"}))
+    assert np.abs(got.world()[0] - orig.world()[0]).max() < 1e-3
+    with caplog.at_level(logging.WARNING, logger="tracker_daemon.motion.retarget"):
+        kept = load_canonical(path, JointMap.from_dict(doc))
+    head, hips = JOINT_NAMES.index("Head"), JOINT_NAMES.index("Hips")
+    assert np.abs(kept.world()[0][:, head, 1] - kept.world()[0][:, hips, 1]).max() < 0.1  # still on its Z
+    assert any("off the file's Y axis" in r.getMessage() and "set up:" in r.getMessage() for r in caplog.records)
+
+
+def test_a_lying_clip_with_a_full_map_stays_lying_and_is_said(tmp_path, caplog):
+    """The full-map path took the up from the clip when the rest pose was no person: a Bandai clip lying down
+    (its hips turned 90 degrees, 15 cm above the floor) came out standing, silently."""
+    import logging
+
+    from tracker_daemon.motion.bvh import read_bvh, write_bvh
+
+    src = Path(__file__).resolve().parent / "fixtures" / "bandai-namco"
+    m = read_bvh(sorted(src.rglob("*.bvh.gz"))[0])
+    turn = quat.from_axis_angle(np.array([1.0, 0.0, 0.0]), np.radians(90.0))  # onto the back
+    rot = m.rotations.copy()
+    rot[:, 0] = quat.mul(np.broadcast_to(turn, rot[:, 0].shape), rot[:, 0])
+    root = m.positions[:, 0].copy()
+    root[:, 1] = 15.0  # (the file is in cm) the hips 15 cm above the floor
+    out = tmp_path / "lying.bvh"
+    write_bvh(out, m.names, m.parents, m.offsets, rot, root, m.frame_time, end_sites=m.end_sites)
+    with caplog.at_level(logging.WARNING, logger="tracker_daemon.motion.retarget"):
+        got = load_canonical(out, builtin_map("bandai"))
+    head, hips = JOINT_NAMES.index("Head"), JOINT_NAMES.index("Hips")
+    rise = got.world()[0][:, head, 1] - got.world()[0][:, hips, 1]
+    assert np.abs(rise).max() < 0.1  # lying: the head level with the hips
+    assert any("off the file's Y axis" in r.getMessage() for r in caplog.records)
 
 
 def test_a_mirrored_file_is_warned(wave_left_file, tmp_path, caplog):

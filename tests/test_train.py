@@ -207,6 +207,23 @@ def test_a_resume_keeps_the_runs_totals_and_so_its_schedule(tmp_path, bundled_da
     assert load_checkpoint(out).step == 6
 
 
+def test_a_resume_at_its_totals_trains_nothing_and_says_so(tmp_path, bundled_data_dir, caplog):
+    """A resume whose saved total is reached (--max-steps 2, resumed with --time-budget alone: the checkpoint's
+    --max-steps stays) trained nothing, without a word, and logged its last validation again."""
+    import logging
+
+    out = tmp_path / "run"
+    assert main(_tiny(tmp_path, bundled_data_dir / "dataset-2", out, "--max-steps", "2")) == 0
+    with caplog.at_level(logging.INFO, logger="sparseposer.train"):
+        assert main(_tiny(tmp_path, bundled_data_dir / "dataset-2", out, "--time-budget", "0.05")) == 0
+    assert load_checkpoint(out).step == 2
+    assert "nothing to train: the run is at its totals (step 2)" in caplog.text
+    lines = (out / "log.csv").read_text().splitlines()
+    col = lines[0].split(",").index("split")
+    rows = [(r.split(",")[0], r.split(",")[col]) for r in lines[1:]]
+    assert len(rows) == len(set(rows)), rows  # each (step, split) once
+
+
 def test_the_log_has_each_step_once(tmp_path, bundled_data_dir):
     """log.csv: a resume after a kill that followed a periodic checkpoint logged the steps past it twice;
     --fresh appended the new run to the old one's log."""

@@ -49,9 +49,9 @@ _PREFIX = re.compile(r"^(def-|org-|mch-|j_bip_|bip0*1[ _]?|bip00[0-9][ _]?|mixam
 _TOKEN = re.compile(r"[A-Z]+(?![a-z])|[A-Z]?[a-z]+|[0-9]+")
 _SIDE = {"left": "L", "l": "L", "right": "R", "r": "R"}
 _CENTRE = {"c", "center", "centre", "mid", "m"}
-# OptiTrack Motive glues a capital side onto a capital word: LUArm, RFArm, LThigh. Only where the
-# rest has a lower-case letter (LUMBAR is no side).
-_GLUED_SIDE = re.compile(r"^([LR])(?=[A-Z][A-Za-z0-9]*[a-z])")
+# OptiTrack Motive glues a capital side onto a capital word: LThigh, RHand, and its two-capital UArm
+# and FArm. Only a single L/R before a capitalised word (LEFTArm is the word LEFT, LUMBAR no side).
+_GLUED_SIDE = re.compile(r"^([LR])(?=[A-Z][a-z]|[UF]Arm)")
 # DAZ Genesis splits a limb segment into two joints: lShldrBend, lShldrTwist (one segment, "shldr").
 SEGMENT_PARTS = {"bend", "twist", "roll"}
 # CMU's ASF names glue the side on: lfemur, rhumerus, lhipjoint.

@@ -238,8 +238,16 @@ def _full_map_up(motion: BVHMotion, src: np.ndarray, g_pos: np.ndarray, g_rot: n
     else:
         rest = rest_positions(motion, HumanoidMatch(source=src, attach=np.zeros((len(JOINT_NAMES), 3))))
         h, hips = JOINT_NAMES.index("Head"), JOINT_NAMES.index("Hips")
-        up = rest[h] - rest[hips] if rest_is_a_person(rest) else (g_pos[:, h] - g_pos[:, hips]).mean(axis=0)
-        world = up_turn(up)
+        if rest_is_a_person(rest):
+            world = up_turn(rest[h] - rest[hips])
+        else:  # no standing rest pose to go by: the file's Y, as BVH has it (a clip lying down stays lying)
+            world = None
+            clip_up = _unit((g_pos[:, h] - g_pos[:, hips]).mean(axis=0))
+            off = float(np.degrees(np.arccos(np.clip(clip_up[1], -1.0, 1.0))))
+            if off > 45.0:
+                log.warning("%s: the head is %.0f deg off the file's Y axis over the clip (lying down, or a file "
+                            "whose up is another axis?): kept Y as up; set up: in the joint map if it is not",
+                            motion.source, off)
     if world is None:
         return None, g_t
     hips_up = _unit(quat.rotate(g_rot[:, 0], quat.rotate(quat.conj(g_t[0]), np.array([0.0, 1.0, 0.0]))).mean(axis=0))
