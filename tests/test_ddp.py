@@ -72,3 +72,21 @@ def test_the_in_sync_check_sees_one_weight_apart(tmp_path, differ):
     answers = sorted(re.findall(r"rank (\d) agree (True|False)", r.stdout))  # (the ranks' lines may run together)
     assert answers == [(str(k), str(not differ)) for k in (0, 1)], r.stdout
 
+
+
+def test_a_bad_validation_file_stops_every_process_in_one_line(tmp_path, bundled_data_dir):
+    """Only rank 0 reads the validation files: its one-line error left rank 1 to die in a collective
+    ('Connection closed by peer'). Now every rank stops on rank 0's line."""
+    import shutil
+
+    data = tmp_path / "data"
+    data.mkdir()
+    for f in (bundled_data_dir / "dataset-2").iterdir():
+        shutil.copy(f, data / f.name)
+    (data / "dataset-2_walk_active_099.bvh").write_text("HIERARCHY\nROOT Hips\n{\n garbage\n")
+    r = _torchrun(["--data", str(data), "--out", str(tmp_path / "bad"), "--split", "style", "--val-styles",
+                   "dataset-2_active", "--batch-size", "16", "--max-steps", "1", "--threads", "1", "--device", "cpu",
+                   "--cache-dir", str(tmp_path / "cache")], tmp_path)
+    assert r.returncode != 0
+    assert "dataset-2_walk_active_099.bvh:4: unexpected 'garbage' in HIERARCHY" in r.stderr, r.stderr[-3000:]
+    assert "Connection closed by peer" not in r.stderr and "broadcast_object_list" not in r.stderr, r.stderr[-3000:]
