@@ -28,13 +28,17 @@ from tracker_daemon.pacer import WindowsTimer
 log = logging.getLogger(__name__)
 
 
+def _number(text: str, what: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not {what}: {text!r}") from None
+
+
 def _seconds(minimum: float, strict: bool):
     """An argparse type: a finite number of seconds, > minimum (strict) or >= minimum."""
     def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+        v = _number(text, "a number of seconds")
         if not math.isfinite(v) or (v <= minimum if strict else v < minimum):
             raise argparse.ArgumentTypeError(f"must be {'>' if strict else '>='} {minimum:g} seconds, found {text}")
         return v
@@ -44,10 +48,7 @@ def _seconds(minimum: float, strict: bool):
 def _metres(lo: float, hi: float):
     """An argparse type: a length in metres within lo..hi (said before the T-pose, not after it)."""
     def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not a length in metres: {text!r}") from None
+        v = _number(text, "a length in metres")
         if not math.isfinite(v) or not lo <= v <= hi:
             raise argparse.ArgumentTypeError(f"must be a length of {lo:g} to {hi:g} m, found {text}")
         return v
