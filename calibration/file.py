@@ -30,7 +30,6 @@ per-user configuration folder (:func:`default_calibration_path`).
 from __future__ import annotations
 
 import datetime
-import difflib
 import logging
 import math
 import os
@@ -50,6 +49,7 @@ from tracker_daemon.files.yaml_loader import (
     TagError,
     error_line,
     load_yaml,
+    unknown_key,
 )
 from tracker_daemon.kinematics import quat
 from tracker_daemon.kinematics.skeleton import JOINT_NAMES, PARENTS, Skeleton
@@ -159,12 +159,9 @@ def _table(path: Path, field: str | None, v: Any, keys: tuple[str, ...] | None =
     would otherwise read as its default, silently)."""
     if not isinstance(v, dict):
         raise CalibrationFileError(path, field, f"must be a mapping, found {type(v).__name__}")
-    if keys is not None:
-        for k in v:
-            if k not in keys:
-                near = difflib.get_close_matches(str(k), keys, n=1)
-                hint = f" (did you mean {near[0]!r}?)" if near else f" (keys here: {', '.join(keys)})"
-                raise CalibrationFileError(path, f"{field}.{k}" if field else str(k), "unknown key" + hint)
+    bad = unknown_key(v, keys) if keys is not None else None
+    if bad is not None:
+        raise CalibrationFileError(path, f"{field}.{bad[0]}" if field else bad[0], f"unknown key ({bad[1]})")
     return v
 
 

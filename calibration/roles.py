@@ -23,6 +23,8 @@ CALIBRATION_ORDER: tuple[Role, ...] = (
 )
 _HANDS = (Role.LEFT_HAND, Role.RIGHT_HAND)
 FOOT_REACH_M = 0.8  # a foot tracker in a T-pose is this close to the headset's vertical line, at most
+LOW_BELOW = 0.3  # of the headset's height: a foot tracker is lower
+PELVIS_BAND = (0.35, 0.75)  # of the headset's height: where a pelvis tracker is (tpose.py checks it too)
 _FEET = (Role.LEFT_FOOT, Role.RIGHT_FOOT)
 
 
@@ -174,17 +176,17 @@ def assign_roles(devices: dict[str, DevicePose], overrides: dict[str, str] | Non
         if any(d is v for v in roles.values()):
             free.remove(d)
 
-    # Trackers: the two lowest are the feet, the remaining one the pelvis.
-    trackers = [d for d in free if d.device_class == DeviceClass.TRACKER]
+    # Trackers: the feet low down on each side, the pelvis at a pelvis's height.
+    trackers = sorted((d for d in free if d.device_class == DeviceClass.TRACKER), key=lambda d: d.position[1])
     need_feet = [r for r in _FEET if r not in roles]
     need_hips = Role.HIPS not in roles
     n_need = len(need_feet) + int(need_hips)
+    h = max(hmd.position[1], 0.5)
     if len(trackers) < n_need:
-        have = sorted(trackers, key=lambda d: d.position[1])
-        h = max(hmd.position[1], 0.5)
-        low = [d for d in have if d.position[1] < 0.3 * h]
+        have = trackers
+        low = [d for d in have if d.position[1] < LOW_BELOW * h]
         missing = []
-        if need_hips and not [d for d in have if d.position[1] >= 0.3 * h]:
+        if need_hips and not [d for d in have if d.position[1] >= LOW_BELOW * h]:
             missing.append(Role.HIPS)
         n_feet_missing = max(0, len(need_feet) - len(low))
         if n_feet_missing == 1 and len(need_feet) == 2 and low:
@@ -194,15 +196,13 @@ def assign_roles(devices: dict[str, DevicePose], overrides: dict[str, str] | Non
         if not missing:
             missing = ([Role.HIPS] if need_hips else []) + need_feet
         raise _missing(missing, f"found {len(trackers)} of {n_need} trackers: {_fmt_devices(have)}")
-    h = max(hmd.position[1], 0.5)
 
     def off_axis(d: DevicePose) -> float:  # horizontal distance from the headset's vertical line
         return float(np.linalg.norm((d.position - hmd.position)[[0, 2]]))
 
     # The feet: of the trackers low down (below 0.3 h), those within a step of the body (not a spare
     # lying in the room), and of those the lowest on each side of it (not a shin or knee tracker).
-    trackers.sort(key=lambda d: d.position[1])
-    floor = [d for d in trackers if d.position[1] < 0.3 * h]
+    floor = [d for d in trackers if d.position[1] < LOW_BELOW * h]
     floor = [d for d in floor if off_axis(d) < FOOT_REACH_M] or sorted(floor, key=off_axis)
     sides = ([d for d in floor if side(d) > 0], [d for d in floor if side(d) <= 0])
     if len(need_feet) == 2 and all(sides):
@@ -221,7 +221,7 @@ def assign_roles(devices: dict[str, DevicePose], overrides: dict[str, str] | Non
         if len(rest) > 1:
             # The pelvis: the one nearest the HMD's vertical line, of those at a pelvis's height
             # (0.35..0.75 h: not a chest or a knee tracker).
-            rest.sort(key=lambda d: (not 0.35 * h < d.position[1] < 0.75 * h, off_axis(d)))
+            rest.sort(key=lambda d: (not PELVIS_BAND[0] * h < d.position[1] < PELVIS_BAND[1] * h, off_axis(d)))
             warnings.append(
                 f"{len(trackers)} trackers: using {rest[0].serial} as the pelvis, ignoring "
                 + ", ".join(d.serial for d in rest[1:])

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from calibration.devices import DevicePose
-from calibration.roles import left_axis
+from calibration.roles import PELVIS_BAND, left_axis
 from tracker_daemon.tracking.sensors import Role
 
 CROUCH_RATIO = 1.15  # pelvis-to-feet over headset-to-pelvis below this: knees bent
@@ -67,7 +67,7 @@ def check_tpose(roles: dict[Role, DevicePose], yaw: float) -> list[str]:
         if p[1] > 0.25:
             problems.append(f"{r} foot is lifted ({p[1]:.2f} m): stand on both feet")
     hip = roles[Role.HIPS].position
-    if not 0.35 * h < hip[1] < 0.75 * h:
+    if not PELVIS_BAND[0] * h < hip[1] < PELVIS_BAND[1] * h:
         problems.append(f"pelvis tracker at {hip[1]:.2f} m for a headset at {h:.2f} m: is it on your belt?")
         return problems
     # Standing, the pelvis is about 1.4x (1.35..1.65 over the synthesized bodies) as far above the feet

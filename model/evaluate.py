@@ -374,13 +374,14 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _eval_files(args) -> tuple[list[Path], str]:
-    """The files to evaluate and what they are: --data as given, or a split's validation part."""
+def _eval_files(args, names: list[str]) -> tuple[list[Path], str]:
+    """The files to evaluate and what they are: --data as given, or a split's validation part (``names``:
+    the methods asked for)."""
     if args.data and args.split is None:
         if args.val_styles:
             raise ValueError("--val-styles needs --split style")
         return list_bvh_files(args.data), ""
-    learned = any(n.strip() not in ("", "ik") for n in args.method.split(","))
+    learned = any(n != "ik" for n in names)
     # The model is read only where it matters: for its split, or to check the split against its training files
     # (an IK-only run on a given split needs no model, nor torch).
     if learned or not args.split or (args.split == "style" and not args.val_styles):
@@ -425,7 +426,7 @@ def main(argv: list[str] | None = None) -> int:
             problem = check_output_path(path, flag) if path else None  # before the evaluation, not after it
             if problem:
                 raise ValueError(problem)
-        files, split_desc = _eval_files(args)
+        files, split_desc = _eval_files(args, names)
         files = pick_files(files, args.max_files)
         if not files:
             raise FileNotFoundError("no BVH files to evaluate")

@@ -439,8 +439,7 @@ def _run(args, dd: distributed.Dist) -> int:
         finally:
             batches.close()
             prog.done()
-        trained = step > (loaded.step if loaded else 0) or not loaded  # (a resume at its totals trains nothing)
-        if not trained:
+        if loaded and step == loaded.step:  # a resume at its totals trains nothing
             log.info("nothing to train: the run is at its totals (step %d); give a larger --max-steps or "
                      "--time-budget to go on", step)
             val_batches = []  # (its last validation is in log.csv already)

@@ -532,10 +532,7 @@ class PoseLogWriter:
                         raise self.error
                     self._salvage()
             except BaseException:
-                if out.partial:
-                    out.keep()
-                else:
-                    out.discard()
+                out.give_up()
                 raise
             path = out.commit()
             self.committed = True  # (a Ctrl+C held meanwhile is delivered when this block ends)

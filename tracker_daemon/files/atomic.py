@@ -79,17 +79,18 @@ class AtomicFile:
                 _check_target(self.path)  # it may have become something else meanwhile
                 os.replace(self.tmp, self.path)
             except OSError as e:
-                self._give_up()
+                self.give_up()
                 if e.filename == str(self.path):
                     raise
                 raise OSError(e.errno, e.strerror or str(e), str(self.path)) from None
             except BaseException:
-                self._give_up()
+                self.give_up()
                 raise
             self.done = True
         return self.path
 
-    def _give_up(self) -> None:
+    def give_up(self) -> None:
+        """A finish that failed: the temporary file removed (``partial``: kept, closed)."""
         if self.partial:
             self.keep()
         else:

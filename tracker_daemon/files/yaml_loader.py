@@ -10,7 +10,8 @@ aliases altogether (``allow_aliases=False``).
 """
 from __future__ import annotations
 
-from typing import Any
+import difflib
+from typing import Any, Iterable
 
 import yaml
 
@@ -136,3 +137,13 @@ def _bad_tagged_value(root: yaml.Node) -> yaml.YAMLError:
         finally:
             probe.dispose()
     return TagError(None, None, "a value does not fit its tag", root.start_mark)
+
+
+def unknown_key(keys: Iterable[Any], known: tuple[str, ...]) -> tuple[str, str] | None:
+    """The first of ``keys`` not in ``known``, and a hint for the message: the nearest known key, else the
+    known ones. (A misspelt optional key would otherwise read as its default, silently.)"""
+    for k in keys:
+        if k not in known:
+            near = difflib.get_close_matches(str(k), known, n=1, cutoff=0.5)
+            return str(k), (f"did you mean {near[0]!r}?" if near else "known: " + ", ".join(known))
+    return None

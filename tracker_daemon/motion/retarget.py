@@ -16,7 +16,6 @@ turning makes that inexact, one warning names them and the error in millimetres.
 """
 from __future__ import annotations
 
-import difflib
 import logging
 from dataclasses import dataclass
 from importlib import resources
@@ -25,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from tracker_daemon.files.yaml_loader import error_line, load_yaml
+from tracker_daemon.files.yaml_loader import error_line, load_yaml, unknown_key
 from tracker_daemon.kinematics import fk, quat
 from tracker_daemon.kinematics.skeleton import JOINT_NAMES, PARENTS
 from tracker_daemon.motion import axes
@@ -57,12 +56,9 @@ UP_AXES = {f"{s}{a}": v * (1.0 if s != "-" else -1.0) for a, v in zip("XYZ", np.
 
 
 def _refuse_unknown(keys, known: tuple[str, ...], where: str) -> None:
-    """A misspelt key would silently change nothing: refuse it, with the nearest known one."""
-    for k in keys:
-        if k not in known:
-            near = difflib.get_close_matches(str(k), known, n=1, cutoff=0.5)
-            hint = f" (did you mean {near[0]!r}?)" if near else f" (known: {', '.join(known)})"
-            raise JointMapError(f"{where}: unknown key {k!r}{hint}")
+    bad = unknown_key(keys, known)
+    if bad is not None:
+        raise JointMapError(f"{where}: unknown key {bad[0]!r} ({bad[1]})")
 
 
 @dataclass
