@@ -245,3 +245,22 @@ def test_status_line_fits_the_terminal_it_redraws_on(monkeypatch):
     assert "rfoot lost" in drawn[120] and "frames" not in drawn[120]  # cut from the end: the count went first
     assert drawn[300].rstrip().endswith("frames 100") and "rfoot lost" in drawn[300]
     assert len(drawn[80]) - 1 == 79 and drawn[300].startswith(drawn[80])
+
+
+def test_the_daemon_reads_the_replay_ahead_once_a_tick_has_sent():
+    # The replay's frames for the next poll are decoded after the send (Daemon.step calls its prefetch),
+    # not in the next tick's poll: after k ticks the replay has answered k frames and decoded two more.
+    from test_replay import _CountedFrames
+
+    from tracker_daemon.backends.poselog import read_poselog
+    from tracker_daemon.backends.replay import AHEAD
+
+    _, cal = _calibrated_walk()
+    frames = _CountedFrames(read_poselog(WALK, on_error="skip").frames[:200])
+    b = ReplayBackend(frames, realtime=False)
+    with OSCCollector() as rx:
+        d = Daemon(b, cal, IKPoseEngine(), [make_output("vmc", "127.0.0.1", rx.port)], paced=False)
+        for k in range(1, 31):
+            assert d.step() is not None
+            assert frames.taken == k + AHEAD
+        d.close()

@@ -153,3 +153,73 @@ def test_record_re_records_a_log(tmp_path, capsys):
     a_frames, b_frames = read_poselog(src).frames, read_poselog(out).frames
     assert [f.t for f in a_frames] == [f.t for f in b_frames]
     assert sum(len(f.events) for f in b_frames) == 1
+
+
+class _CountedFrames:
+    """A list of frames whose iteration counts the frames taken: what a replay decodes, and when."""
+
+    def __init__(self, frames: list[FrameSample]) -> None:
+        self.frames, self.taken = frames, 0
+
+    def __iter__(self):
+        for f in self.frames:
+            self.taken += 1
+            yield f
+
+
+def _answers(backend: ReplayBackend, now: list[float], steps: list[float], prefetch: bool):
+    """(time, k, events) of each poll as the clock moves by ``steps``; with ``prefetch`` after each poll,
+    as the daemon calls it, also the frames each poll decoded itself."""
+    out, decoded_in_poll = [], []
+    backend.open()
+    for dt in steps:
+        now[0] += dt
+        before = backend.source.taken
+        f = backend.poll()
+        decoded_in_poll.append(backend.source.taken - before)
+        out.append(None if f is None else (round(f.t, 9), _k(f), [(e.device_index, e.button) for e in f.events]))
+        if prefetch:
+            backend.prefetch()
+    return out, decoded_in_poll
+
+
+def test_prefetch_decodes_between_ticks_and_answers_the_same_frames():
+    # frames at 60 Hz with a trigger press on some, a clock jump (re-synced) and a looped start; the clock
+    # moves a period a tick, twice two (frames stepped over: their events carried)
+    frames = []
+    for k in range(40):
+        m = np.hstack([np.eye(3), np.array([[k * 0.01], [1.6], [0.0]])])
+        t = 100.0 + k / 60.0 + (50.0 if k >= 20 else 0.0)
+        ev = [ButtonEvent(1, "Trigger", True)] if k % 7 == 3 else []
+        frames.append(FrameSample(t=t, devices=[DeviceSample(0, "HMD", "S", None, m, True)], events=ev))
+    steps = [0.0] + [1 / 60] * 30 + [2 / 60, 2 / 60] + [1 / 60] * 60
+    for loop in (False, True):
+        runs = []
+        for prefetch in (False, True):
+            now = [0.0]
+            b = ReplayBackend(_CountedFrames(frames), realtime=True, loop=loop, clock=lambda: now[0])
+            runs.append(_answers(b, now, steps, prefetch))
+            b.close()
+        (plain, _), (ahead, in_poll) = runs
+        assert ahead == plain  # the same frames, times and events, with or without reading ahead
+        assert any(a is not None and a[2] for a in ahead) and (loop or ahead[-1] is None)
+        # read ahead, a poll decodes nothing itself, even when the clock stepped over a frame
+        # (the first poll follows open(), which decodes the first frame)
+        assert in_poll[1:] == [0] * (len(steps) - 1), in_poll
+    # fast mode: the same frames, none decoded by a poll once read ahead
+    for prefetch in (False, True):
+        b = ReplayBackend(_CountedFrames(frames), realtime=False)
+        b.open()
+        ks, in_poll = [], []
+        while True:
+            before = b.source.taken
+            f = b.poll()
+            in_poll.append(b.source.taken - before)
+            if f is None:
+                break
+            ks.append(_k(f))
+            if prefetch:
+                b.prefetch()
+        assert ks == list(range(40))
+        assert (sum(in_poll[1:]) == 0) if prefetch else (sum(in_poll) == 39)
+

@@ -194,3 +194,36 @@ def test_a_pose_that_is_not_finite_does_not_stay_in_the_filter(onnx_model, walk_
     eng._keep_smoothed(np.full((N_JOINTS, 4), np.nan, dtype=np.float32))  # as if the graph had answered NaN
     assert eng._smoothed is None
     assert np.isfinite(eng.infer(*windows[1])).all()  # started afresh, not NaN for ever
+
+
+def test_the_bound_tick_calls_give_the_plain_runs_poses_and_keep_nothing_of_theirs(onnx_model, walk_file):
+    # infer and infer_reach run through the engine's own bound buffers; what they return must be the plain
+    # feed's (outputs()), filter and sign anchor included, and stay as it was through the next calls
+    eng = OnnxPoseEngine(onnx_model["dir"])
+    ref = OnnxPoseEngine(onnx_model["dir"], smoothing=0.0)  # the plain runs, filtered here by hand below
+    offsets, windows = _walk_windows(walk_file, every=1, n=6)
+    eng.set_skeleton(offsets)
+    ref.set_skeleton(offsets)
+    weight = np.array([0.0, 1.0, 1.0, 0.5, 1.0, 1.0])
+    kept, prev_net = [], None
+    for k, (sp, sr) in enumerate(windows):
+        reach = k % 2 == 1
+        got = eng.infer_reach(sp, sr, weight) if reach else (eng.infer(sp, sr), None)
+        # the plain run of the same window, from the same filter state and anchor
+        feed = dict(ref._window(sp, sr))
+        feed[mm.IN_REACH_WEIGHT] = weight if reach else np.zeros(6)
+        if prev_net is not None:
+            feed[mm.IN_SMOOTH_PREV], feed[mm.IN_SMOOTH_ALPHA] = prev_net, eng._alpha_on
+        names = [mm.OUT_NETWORK_LOCAL, mm.OUT_LOCAL, mm.OUT_SIGN_ANCHOR]
+        net, reached, anchor = ref._rt.run(names, feed)
+        ref._feed[mm.IN_SIGN_REF] = anchor
+        prev_net = net
+        assert np.abs(np.abs(np.sum(got[0] * net, axis=-1)) - 1.0).max() < 1e-6
+        if reach:
+            assert np.abs(np.abs(np.sum(got[1] * reached, axis=-1)) - 1.0).max() < 1e-6
+        np.testing.assert_array_equal(eng.sign_anchor, anchor)
+        kept.append((got[0].copy(), got[0], None if got[1] is None else (got[1].copy(), got[1])))
+    for copy, returned, r in kept:  # nothing returned was overwritten by a later call
+        np.testing.assert_array_equal(returned, copy)
+        if r is not None:
+            np.testing.assert_array_equal(r[1], r[0])

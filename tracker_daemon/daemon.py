@@ -14,7 +14,9 @@ One tick (:meth:`Daemon.step`):
 6. build the :class:`BodyFrame`: root (Hips) position from the pelvis sensor,
    world transforms by FK with the calibrated offsets, the head from the HMD;
 7. validate it (finite, unit quaternions, sane positions; a bad one is never
-   sent: the last good frame goes instead) and send it to every output.
+   sent: the last good frame goes instead) and send it to every output;
+8. then, the tick's clock read, the backend's work for the next poll (``prefetch``: the replay
+   decodes its next frames while the core is still warm, so that its poll is a device's).
 
 Scheduling: :mod:`tracker_daemon.pacer`.
 """
@@ -136,6 +138,9 @@ class Daemon:
         reach_graph: str | Path | None = REACH_GRAPH,
     ) -> None:
         self.backend = backend
+        # a backend's work for the next tick that can be done once this one has sent (the replay decodes its
+        # next frames): after the tick's clock, while the core is still warm from it
+        self._prefetch: Callable[[], None] | None = getattr(backend, "prefetch", None)
         self.engine = engine
         self.outputs = list(outputs)
         self.rate_hz = float(rate_hz)
@@ -295,6 +300,8 @@ class Daemon:
         tick_ms = (t_end - t_start) * 1000.0
         self.stats.add_tick(tick_ms, graph_ms, now=t_end)
         res = TickResult(sample, frame, tick_ms, graph_ms)
+        if self._prefetch is not None:
+            self._prefetch()
         if self.on_tick is not None:
             self.on_tick(res)
         return res

@@ -63,6 +63,9 @@ class FrameSample:
 
 
 class DeviceBackend(Protocol):
+    """``open``, ``poll`` once a tick, ``close``. A backend may also have ``prefetch()``: work for the next
+    poll that can be done between ticks (the daemon calls it once a tick has sent; the replay decodes ahead)."""
+
     def open(self) -> None: ...
 
     def poll(self) -> FrameSample | None:

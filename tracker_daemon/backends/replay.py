@@ -16,9 +16,15 @@ stops being readable (``read_error``), as if the log ended there.
 
 Frames are streamed from the file (a 10-minute log is not held in memory);
 a :class:`~tracker_daemon.backends.poselog.PoseLog` or a list of frames works too.
+
+Reading ahead: :meth:`prefetch` decodes the frames the next poll will look at (up to
+``AHEAD`` of them) between ticks, when the daemon has sent its frame, so that a poll
+is what a device's is: take the frame whose time has come. Without it a poll decodes
+what it needs itself; either way the frames, their times and their events are the same.
 """
 from __future__ import annotations
 
+import collections
 import copy
 import logging
 import time
@@ -29,6 +35,10 @@ from tracker_daemon.backends.base import FrameSample
 from tracker_daemon.backends.poselog import PoseLog, PoseLogReader
 
 log = logging.getLogger(__name__)
+
+# Frames decoded ahead by prefetch(): the one a poll answers, one more for a late tick to step over, and
+# the one after them, which tells the poll where to stop.
+AHEAD = 3
 
 
 class ReplayBackend:
@@ -61,7 +71,8 @@ class ReplayBackend:
         self.frames_returned = 0
         self._it: Iterator[FrameSample] | None = None
         self._reader: PoseLogReader | None = None
-        self._next: FrameSample | None = None
+        self._ahead: collections.deque[FrameSample] = collections.deque()  # decoded, not yet answered
+        self._exhausted = False  # the log (without loop: its last pass) has no frame left to decode
         self._current: FrameSample | None = None
         self._pending_events: list = []
         self._offset = 0.0  # added to log times (grows with each loop)
@@ -144,13 +155,16 @@ class ReplayBackend:
         self.read_error = None
         self._prev_t = None
         self._open_pass()
-        self._next = next(self._it, None)  # type: ignore[arg-type]
-        if self._next is None:
+        self._ahead.clear()
+        self._exhausted = False
+        first = next(self._it, None)  # type: ignore[arg-type]
+        if first is None:
             if self._reader is not None and self._reader.read_error:
                 raise ValueError(self._reader.read_error)
             raise ValueError(f"{self.source}: the pose log has no frames")
-        self._next = self._check_clock(self._next)
-        self._first_t = self._next.t
+        first = self._check_clock(first)
+        self._ahead.append(first)
+        self._first_t = first.t
         rate = self.header.get("rate_hz") if isinstance(self.header, dict) else None
         if isinstance(rate, (int, float)) and rate > 0:
             self._period = 1.0 / float(rate)
@@ -163,28 +177,51 @@ class ReplayBackend:
         """Where the log's clock stands now (real-time mode)."""
         return self._first_t + (self.clock() - self._t0_wall) * self.speed
 
+    def _peek(self) -> FrameSample | None:
+        """The next frame not yet answered (decoded now if prefetch has not), or None at the log's end."""
+        if not self._ahead and not self._exhausted:
+            f = self._pull()
+            if f is None:
+                self._exhausted = True
+            else:
+                self._ahead.append(f)
+        return self._ahead[0] if self._ahead else None
+
+    def prefetch(self) -> None:
+        """Decode ahead what the next poll will look at (between ticks: the daemon calls it after its send).
+        The frames answered are the same with or without it."""
+        if not self._opened or self._ended:
+            return
+        while len(self._ahead) < AHEAD and not self._exhausted:
+            f = self._pull()
+            if f is None:
+                self._exhausted = True
+            else:
+                self._ahead.append(f)
+
     def poll(self) -> FrameSample | None:
         if not self._opened:
             self.open()
         if self._ended:
             return None
         if not self.realtime:
-            f = self._next
+            f = self._peek()
             if f is None:
                 self._ended = True
                 return None
-            self._next = self._pull()
+            self._ahead.popleft()
             self.frames_returned += 1
             return f
         now = self.log_time()
-        while self._next is not None and self._next.t <= now:
-            self._current = self._next
+        nxt = self._peek()
+        while nxt is not None and nxt.t <= now:
+            self._current = self._ahead.popleft()
             self._pending_events.extend(self._current.events)
-            self._next = self._pull()
             self.frames_returned += 1
+            nxt = self._peek()
         if self._current is None:  # before the first frame (cannot happen after open)
             return None
-        if self._next is None and now > self._current.t + self._period:
+        if nxt is None and now > self._current.t + self._period:
             self._ended = True
             return None
         out = copy.copy(self._current)

@@ -31,6 +31,11 @@
 onnxruntime runs single-threaded by default (``threads=1``) so that the engine
 coexists with SteamVR and a game; ``threads`` raises the intra-op thread count.
 ``last_ms`` is the last ``session.run`` alone, in milliseconds (the bench's graph_ms).
+
+A tick's call (``infer``, ``infer_reach``) runs through onnxruntime's IOBinding: its inputs and
+outputs live in the engine's own buffers, bound once per skeleton, so that the call converts and
+allocates nothing (on a 2-vCPU VM at 60 Hz, 0.13 ms less a call than ``session.run`` with a feed);
+what changes from tick to tick is copied into them. The other calls use a plain feed.
 """
 from __future__ import annotations
 
@@ -130,6 +135,38 @@ def _check_io(session, path: Path, name: str, shape: tuple, kind: str = "input",
         raise MetadataError(f"{path.name}: graph {kind} '{name}' expected tensor({dtype}), found {found[name].type}")
 
 
+_NUMPY_TYPES = {"tensor(float)": np.float32, "tensor(double)": np.float64}
+
+
+class _BoundRun:
+    """One tick graph call with its inputs and outputs in buffers the engine owns (onnxruntime's IOBinding:
+    the OrtValues wrap the numpy memory, no copy). ``outputs``: the output names, in order."""
+
+    def __init__(self, session, inputs: dict[str, np.ndarray], outputs: list[str]) -> None:
+        import onnxruntime as ort
+
+        self.session = session
+        self.binding = session.io_binding()
+        self._values = []  # kept: the binding holds the OrtValues, these the numpy memory under them
+        for name, arr in inputs.items():
+            v = ort.OrtValue.ortvalue_from_numpy(arr)
+            self._values.append((v, arr))
+            self.binding.bind_ortvalue_input(name, v)
+        spec = {o.name: o for o in session.get_outputs()}
+        self.outputs: list[np.ndarray] = []
+        for name in outputs:
+            buf = np.empty(tuple(spec[name].shape), dtype=_NUMPY_TYPES[spec[name].type])
+            v = ort.OrtValue.ortvalue_from_numpy(buf)
+            self._values.append((v, buf))
+            self.binding.bind_ortvalue_output(name, v)
+            self.outputs.append(buf)
+
+    def run(self) -> list[np.ndarray]:
+        """The outputs, in the same buffers every call (the caller copies what it keeps)."""
+        self.session.run_with_iobinding(self.binding)
+        return self.outputs
+
+
 class OnnxPoseEngine:
     """SparsePoser (ONNX, onnxruntime) behind the PoseEngine protocol.
 
@@ -223,7 +260,17 @@ class OnnxPoseEngine:
         self._alpha_off = np.ones(1, dtype=np.float32)
         self._identity = np.zeros((J, 4), dtype=np.float32)
         self._identity[:, 0] = 1.0
-        self._smoothed: np.ndarray | None = None  # the filter's last output (float32), None: start afresh
+        # The tick calls' own input buffers (bound in set_skeleton): the window, the reach weights (0: the
+        # network's pose), the filter's last output and its alpha (identity and 1: off), the sign anchor.
+        self._b_pos = np.zeros(self._pos_shape)
+        self._b_rot = np.zeros(self._rot_shape)
+        self._b_weight = np.zeros(N_SPARSE)
+        self._b_prev = self._identity.copy()
+        self._b_alpha = self._alpha_off.copy()
+        self._b_anchor = self._no_anchor.copy()
+        self._filtering = False  # _b_prev holds the filter's last output (else: start afresh)
+        self._tick_local: _BoundRun | None = None
+        self._tick_both: _BoundRun | None = None
         self._feed: dict[str, np.ndarray] | None = None
         self._prev: np.ndarray | None = None
         self._prev_reached: np.ndarray | None = None
@@ -250,14 +297,32 @@ class OnnxPoseEngine:
         if self.smoothing_settings is not None:  # off: the calls that do not filter
             self._feed[IN_SMOOTH_PREV] = self._identity
             self._feed[IN_SMOOTH_ALPHA] = self._alpha_off
+        self._set_filter(None)
         if self.sign_band:
-            self._feed[IN_SIGN_REF] = self._no_anchor
-        self._smoothed = None
+            self._b_anchor[:] = self._no_anchor
+            self._feed[IN_SIGN_REF] = self._b_anchor  # (the other calls start from the tick's anchor too)
         self._prev = None
         self._prev_reached = None
+        bound = {**{k: v for k, v in self._feed.items() if k != IN_SIGN_REF},
+                 IN_WINDOW_POS: self._b_pos, IN_WINDOW_ROT: self._b_rot}
+        if self.reach_settings is not None:
+            bound[IN_REACH_WEIGHT] = self._b_weight
+        if self.smoothing_settings is not None:
+            bound[IN_SMOOTH_PREV], bound[IN_SMOOTH_ALPHA] = self._b_prev, self._b_alpha
+        if self.sign_band:
+            bound[IN_SIGN_REF] = self._b_anchor
+        self._tick_local = _BoundRun(self._rt, bound, self._local_only)
+        self._tick_both = _BoundRun(self._rt, bound, self._both) if self.reach_settings is not None else None
 
     def _window(self, sparse_pos: np.ndarray, sparse_rot: np.ndarray) -> dict[str, np.ndarray]:
         """The feed with this window in it (float64, contiguous: the ring buffer's views pass as they are)."""
+        pos, rot = self._checked(sparse_pos, sparse_rot)
+        feed = self._feed
+        feed[IN_WINDOW_POS] = pos
+        feed[IN_WINDOW_ROT] = rot
+        return feed
+
+    def _checked(self, sparse_pos: np.ndarray, sparse_rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self._feed is None:
             raise RuntimeError("OnnxPoseEngine: call set_skeleton(offsets) first")
         pos = np.ascontiguousarray(sparse_pos, dtype=np.float64)
@@ -268,10 +333,13 @@ class OnnxPoseEngine:
             raise ValueError(f"sparse_rot: expected shape {self._rot_shape}, found {rot.shape}")
         if not (np.isfinite(pos).all() and np.isfinite(rot).all()):  # 3 us: the daemon never sends one
             raise ValueError("sparse input: not finite")
-        feed = self._feed
-        feed[IN_WINDOW_POS] = pos
-        feed[IN_WINDOW_ROT] = rot
-        return feed
+        return pos, rot
+
+    def _tick_window(self, sparse_pos: np.ndarray, sparse_rot: np.ndarray) -> None:
+        """This window into the tick calls' bound buffers."""
+        pos, rot = self._checked(sparse_pos, sparse_rot)
+        np.copyto(self._b_pos, pos)
+        np.copyto(self._b_rot, rot)
 
     def _run(self, names: list[str], feed: dict[str, np.ndarray]) -> list[np.ndarray]:
         t0 = time.perf_counter()
@@ -303,7 +371,8 @@ class OnnxPoseEngine:
 
     def infer(self, sparse_pos: np.ndarray, sparse_rot: np.ndarray) -> np.ndarray:
         """Local rotations (J, 4) of the current (last) frame, the network's: one session.run."""
-        local = self._run_tick(self._local_only, self._window(sparse_pos, sparse_rot))[0]
+        self._tick_window(sparse_pos, sparse_rot)
+        local = self._run_tick(self._tick_local)[0]
         self._prev = local = _aligned(local.astype(np.float64), self._prev)
         return local
 
@@ -314,12 +383,12 @@ class OnnxPoseEngine:
         ``reach_weight`` (6,) onto the window's last frame (``ReachStep.solve``): one session.run."""
         if self.reach_settings is None:
             raise RuntimeError(f"{self.path.name}: this model's tick graph has no reach step (re-export it)")
-        feed = self._window(sparse_pos, sparse_rot)
-        feed[IN_REACH_WEIGHT] = self._weights(reach_weight)
+        self._tick_window(sparse_pos, sparse_rot)
+        np.copyto(self._b_weight, self._weights(reach_weight))
         try:
-            net, reached = self._run_tick(self._both, feed)
+            net, reached = self._run_tick(self._tick_both)
         finally:
-            feed[IN_REACH_WEIGHT] = self._no_reach  # the feed's default for the other calls
+            self._b_weight[:] = 0.0  # the network's pose, for infer
         self._prev = net = _aligned(net.astype(np.float64), self._prev)
         self._prev_reached = reached = _aligned(reached.astype(np.float64), self._prev_reached)
         return net, reached
@@ -328,32 +397,41 @@ class OnnxPoseEngine:
     def sign_anchor(self) -> np.ndarray | None:
         """(6, 4) the sign anchor the next tick starts from (``shift_ensemble.anchored_sign``; the
         identity: none yet), or None for a file without one (format 4 and older)."""
-        return np.array(self._feed[IN_SIGN_REF]) if self.sign_band and self._feed is not None else None
+        return self._b_anchor.copy() if self.sign_band and self._feed is not None else None
 
-    def _run_tick(self, names: list[str], feed: dict[str, np.ndarray]) -> list[np.ndarray]:
-        """A tick's run (``names[0]``: the network's pose). With the smoothing in the graph, the filter on
-        from its last output (none yet: passed through, and it starts), and this output kept as its past;
-        with the sign anchor, this tick's kept for the next (``names``' last, not returned)."""
-        if self.smoothing_settings is not None and self._smoothed is not None:
-            feed[IN_SMOOTH_PREV] = self._smoothed
-            feed[IN_SMOOTH_ALPHA] = self._alpha_on
-        try:
-            outs = self._run(names, feed)
-        finally:
-            if self.smoothing_settings is not None:
-                feed[IN_SMOOTH_PREV] = self._identity
-                feed[IN_SMOOTH_ALPHA] = self._alpha_off
+    def _run_tick(self, bound: _BoundRun | None) -> list[np.ndarray]:
+        """A tick's run (its outputs' first: the network's pose), in the bound buffers. With the smoothing
+        in the graph, the filter runs from its last output (none yet: passed through, and it starts), and
+        this output is kept as its past; with the sign anchor, this tick's is kept for the next (the
+        outputs' last, not returned). The outputs are the binding's buffers: the caller copies them."""
+        if bound is None:
+            raise RuntimeError("OnnxPoseEngine: call set_skeleton(offsets) first")
+        t0 = time.perf_counter()
+        outs = bound.run()
+        self.last_ms = (time.perf_counter() - t0) * 1000.0
         if self.sign_band:
-            anchor = outs.pop()
+            anchor = outs[-1]
             # a window that was not finite must not anchor the next: the next starts canonical instead
-            feed[IN_SIGN_REF] = anchor if np.isfinite(anchor).all() else self._no_anchor
+            np.copyto(self._b_anchor, anchor if np.isfinite(anchor).all() else self._no_anchor)
+            outs = outs[:-1]
         if self.smoothing_settings is not None:
             self._keep_smoothed(outs[0])
         return outs
 
+    @property
+    def _smoothed(self) -> np.ndarray | None:
+        """The filter's last output (float32), or None: it starts afresh."""
+        return self._b_prev if self._filtering else None
+
     def _keep_smoothed(self, local: np.ndarray) -> None:
         # a pose that is not finite must not become the filter's past for good: it starts afresh instead
-        self._smoothed = local if np.isfinite(local).all() else None
+        self._set_filter(local if np.isfinite(local).all() else None)
+
+    def _set_filter(self, last: np.ndarray | None) -> None:
+        """The bound filter inputs: from ``last`` (the filter on), or afresh (identity, alpha 1: off)."""
+        self._filtering = last is not None
+        np.copyto(self._b_prev, self._identity if last is None else last)
+        np.copyto(self._b_alpha, self._alpha_on if self._filtering else self._alpha_off)
 
     @staticmethod
     def _weights(w: np.ndarray) -> np.ndarray:
