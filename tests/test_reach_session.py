@@ -153,3 +153,29 @@ def test_the_daemon_reaches_from_a_steadied_pose_through_the_reach_graph(tmp_pat
     assert len(frames) == n
     off, _ = _replay(OnnxPoseEngine(), reach=False)
     assert off.reach is None and off.reach_after is None and off._reach_graph is None  # reach off: nothing opened
+
+
+def test_the_reach_session_answers_a_new_array_each_solve_and_names_a_wrong_shape(tmp_path):
+    s = ReachSession()
+    s.set_offsets(REFERENCE_OFFSETS)
+    first_net, second_net = _pose(1), _pose(2)
+    tp, tq = _targets(first_net, 0.1, 51, REFERENCE_OFFSETS)
+    first = s.solve(first_net, tp, tq, np.ones(6))
+    kept = first.copy()
+    second = s.solve(second_net, tp, tq, np.ones(6))  # (the bound output buffer is written again)
+    np.testing.assert_array_equal(first, kept)
+    assert not np.array_equal(first, second)
+    np.testing.assert_array_equal(s.solve(first_net, tp, tq, np.ones(6)), kept)  # the same inputs, the same pose
+    with pytest.raises(ValueError, match=r"reach graph: weight expected shape \(6,\), found \(5,\)"):
+        s.solve(first_net, tp, tq, np.ones(5))
+    with pytest.raises(ValueError, match=r"reach graph: offsets expected shape \(21, 3\)"):
+        s.set_offsets(np.zeros((20, 3)))
+    # a graph whose output is not the reached pose is refused at load, by name
+    m = onnx.load(str(REACH_GRAPH))
+    m.graph.output[0].name = "something_else"
+    for node in m.graph.node:
+        node.output[:] = ["something_else" if o == "local_rotations" else o for o in node.output]
+    bad = tmp_path / "renamed.onnx"
+    onnx.save(m, str(bad))
+    with pytest.raises(ReachGraphError, match="renamed.onnx: outputs something_else, expected local_rotations"):
+        ReachSession(bad)

@@ -370,3 +370,33 @@ def test_a_riding_pelvis_whose_headset_drops_out_is_faded_back_onto_it(head_lost
     fed = _walk(TrackingState(), range(20, 40), head_lost)
     steps = np.linalg.norm(np.diff(np.array([f for f, _, _ in fed]), axis=0), axis=1)
     assert steps.max() < 2.0 / 60 + 0.021 + 1e-9  # the walk's own step plus at most a fade step: no jump
+
+
+def test_steady_pulls_each_sensors_joints_by_its_own_weight_as_one_slerp_each_would():
+    # several sensors steadied at once, each at its own weight: the same floats as one slerp per sensor
+    from tracker_daemon.kinematics.skeleton import N_JOINTS
+    from tracker_daemon.tracking.state import _STEADIED
+
+    pos, rot = _tpose_sparse()
+    ts = TrackingState(lost_smoothing=0.25)
+    ts.update(0.0, pos, rot, np.ones(6, dtype=bool))
+    rng = np.random.default_rng(5)
+    last = quat.normalize(rng.normal(size=(N_JOINTS, 4)))
+    new = quat.normalize(rng.normal(size=(N_JOINTS, 4)))
+    lost = np.array([True, False, True, True, False, True])  # pelvis, left foot, head, right hand tracking
+    for frame in range(1, 12):  # lost for 5 frames, then back: weights lost_smoothing, then releasing
+        valid = lost if frame < 6 else np.ones(6, dtype=bool)
+        p = pos.copy()
+        p[~valid] = np.nan
+        ts.update(frame / 60, p, rot, valid)
+        w_before = ts._steady_w.copy()
+        out = ts.steady(new, last)
+        w = ts._steady_w
+        assert frame < 6 or not np.array_equal(w, w_before) or w.min() >= 1.0
+        want = new.copy()
+        for k in np.flatnonzero(w < 1.0):
+            idx = _STEADIED[k]
+            want[idx] = quat.slerp(last[idx], new[idx], np.full(len(idx), w[k]))
+        np.testing.assert_array_equal(out, want)
+        if frame < 6:
+            assert (w < 1.0).sum() == 2

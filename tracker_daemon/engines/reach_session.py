@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from tracker_daemon.engines.onnx_engine import session_options
-from tracker_daemon.kinematics.skeleton import N_JOINTS
+from tracker_daemon.kinematics.skeleton import N_JOINTS, SPARSE_JOINTS
 from tracker_daemon.paths import REACH_GRAPH
 
 log = logging.getLogger(__name__)
@@ -34,6 +34,7 @@ REACH_FORMAT_VERSION = 1
 # sensors' fed joints (the root at target_pos[0]), offsets (J, 3) the skeleton, weight (6,) per sensor
 REACH_INPUTS = ("local", "target_pos", "target_rot", "offsets", "weight")
 REACH_OUTPUT = "local_rotations"
+N_SPARSE = len(SPARSE_JOINTS)
 
 
 class ReachGraphError(ValueError):
@@ -79,22 +80,42 @@ class ReachSession:
         names = tuple(x.name for x in self._session.get_inputs())
         if sorted(names) != sorted(REACH_INPUTS):
             raise ReachGraphError(f"{self.path}: inputs {', '.join(names)}, expected {', '.join(REACH_INPUTS)}")
+        outs = tuple(x.name for x in self._session.get_outputs())
+        if outs != (REACH_OUTPUT,):
+            raise ReachGraphError(f"{self.path}: outputs {', '.join(outs)}, expected {REACH_OUTPUT}")
         self.settings: dict = settings
-        self._feed: dict[str, np.ndarray] = {}
-        self.set_offsets(np.zeros((N_JOINTS, 3)))
+        # Inputs and output in buffers of our own, bound once (onnxruntime's IOBinding: a call converts and
+        # allocates nothing); each solve copies its arrays in.
+        self._in = {"local": np.zeros((N_JOINTS, 4)), "target_pos": np.zeros((N_SPARSE, 3)),
+                    "target_rot": np.zeros((N_SPARSE, 4)), "offsets": np.zeros((N_JOINTS, 3)),
+                    "weight": np.zeros(N_SPARSE)}
+        self._out = np.zeros((N_JOINTS, 4))
+        self._binding = self._session.io_binding()
+        self._values = [ort.OrtValue.ortvalue_from_numpy(a) for a in (*self._in.values(), self._out)]
+        for name, v in zip(self._in, self._values):
+            self._binding.bind_ortvalue_input(name, v)
+        self._binding.bind_ortvalue_output(REACH_OUTPUT, self._values[-1])
 
     def set_offsets(self, offsets: np.ndarray) -> None:
         """The calibrated user's skeleton (J, 3); once per calibration."""
-        self._feed["offsets"] = np.ascontiguousarray(offsets, dtype=np.float64)
+        self._copy_in("offsets", offsets)
+
+    def _copy_in(self, name: str, a: np.ndarray) -> None:
+        buf = self._in[name]
+        a = np.asarray(a, dtype=np.float64)
+        if a.shape != buf.shape:
+            raise ValueError(f"reach graph: {name} expected shape {buf.shape}, found {a.shape}")
+        np.copyto(buf, a)
 
     def solve(self, local: np.ndarray, target_pos: np.ndarray, target_rot: np.ndarray,
               weight: np.ndarray) -> np.ndarray:
-        feed = self._feed
-        feed["local"] = np.ascontiguousarray(local, dtype=np.float64)
-        feed["target_pos"] = np.ascontiguousarray(target_pos, dtype=np.float64)
-        feed["target_rot"] = np.ascontiguousarray(target_rot, dtype=np.float64)
-        feed["weight"] = np.ascontiguousarray(weight, dtype=np.float64)
-        return self._session.run(None, feed)[0]
+        """The reached local rotations (J, 4), a new array."""
+        self._copy_in("local", local)
+        self._copy_in("target_pos", target_pos)
+        self._copy_in("target_rot", target_rot)
+        self._copy_in("weight", weight)
+        self._session.run_with_iobinding(self._binding)
+        return self._out.copy()
 
 
 def open_reach_session(path: str | Path | None = REACH_GRAPH) -> ReachSession | None:

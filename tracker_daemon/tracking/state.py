@@ -68,6 +68,9 @@ _STEADIED = tuple(
     else np.array(LIMB_CHAINS[s.limb])
     for s in SENSORS
 )
+# The same rows as one list, and the sensor each belongs to (the sets are disjoint): one slerp for all.
+_STEADIED_ROWS = np.concatenate(_STEADIED)
+_STEADIED_SENSOR = np.concatenate([np.full(len(idx), k) for k, idx in enumerate(_STEADIED)])
 
 
 def _yaw_frame(q: np.ndarray) -> np.ndarray:
@@ -226,12 +229,14 @@ class TrackingState:
         self._steady_idle = all_ok and bool(np.all(self._steady_w >= 1.0))
         if last_local is None or self.lost_smoothing >= 1.0:
             return local
-        out = local
-        for k in np.flatnonzero(self._steady_w < 1.0):
-            idx = _STEADIED[k]
-            if out is local:
-                out = local.copy()
-            out[idx] = quat.slerp(last_local[idx], local[idx], np.full(len(idx), self._steady_w[k]))
+        w = self._steady_w[_STEADIED_SENSOR]
+        pulled = w < 1.0
+        if not pulled.any():
+            return local
+        # every steadied row in one slerp (row by row the same floats as one slerp per sensor)
+        idx = _STEADIED_ROWS[pulled]
+        out = local.copy()
+        out[idx] = quat.slerp(last_local[idx], local[idx], w[pulled])
         return out
 
     # -- fades (offset decay, speed-limited)
