@@ -9,7 +9,7 @@ network alone, on ticks whose pose the tracking state or the calibration hold ch
 the reach after it (the reach graph, or numpy's step), the clean-up, FK, the validation and each output's
 encode + send. Prints, per stage, how many ticks called it and its p50 / mean / p99 (us); then the slowest
 1 % of ticks (after the bench's warm-up) against the middle fifth, stage by stage; then the tick's p50 / p99
-split by path (one call, or the network then the reach). What is left of a tick outside the stages is the
+split by path (one call; one call that also steadied or held the pose, format 6; or the network then the reach). What is left of a tick outside the stages is the
 step's own code (``rest``). The timers cost a few microseconds a tick, so the tick is a little dearer here
 than in the bench alone: compare stages with each other, and runs with runs of this script.
 """
@@ -41,6 +41,7 @@ class StageTimes:
         self.seconds: dict[str, list[float]] = collections.defaultdict(list)
         self.ticks: dict[str, list[int]] = collections.defaultdict(list)
         self.tick = 0
+        self.pulled: list[int] = []  # the ticks whose one call also steadied or held the pose
 
     def wrap(self, name: str, f):
         clock, seconds, ticks = time.perf_counter, self.seconds[name], self.ticks[name]
@@ -102,7 +103,10 @@ class TimedDaemon(daemon_module.Daemon):
 
     def step(self, t_start=None):
         TIMES.tick += 1
+        pulled = getattr(self, "pulled_ticks", 0)
         res = super().step(t_start)
+        if getattr(self, "pulled_ticks", 0) > pulled:  # the one call steadied or held the pose too (format 6)
+            TIMES.pulled.append(TIMES.tick)
         if res is not None:  # the daemon's own measure: its wake-up (or the last tick's end) to its send
             TIMES.seconds["tick"].append(res.tick_ms / 1000.0)
             TIMES.ticks["tick"].append(TIMES.tick)
@@ -125,19 +129,25 @@ def report(times: StageTimes, skip: int) -> dict:
     slow = after & (tick >= np.percentile(t, 99))
     lo, hi = np.percentile(t, [40, 60])
     mid = after & (tick >= lo) & (tick <= hi)
-    stages = {name: _stats(np.asarray(times.seconds[name])) for name in times.seconds if name != "tick"}
+    stages = {name: _stats(np.asarray(times.seconds[name])) for name in times.seconds
+              if name != "tick" and times.seconds[name]}  # (a stage that never ran: none)
     stages["rest"] = _stats(per["rest"][ran])
+    per = {name: a for name, a in per.items() if times.seconds.get(name, True)}  # (the stages that ran)
     rows = {name: {"slowest_1pct_mean_us": round(float(a[slow].mean()) * 1e6, 1),
                    "middle_mean_us": round(float(a[mid].mean()) * 1e6, 1),
                    "ticks_in_slowest": int(np.count_nonzero(a[slow]))} for name, a in per.items()}
     paths = {}
-    for name, label in ((ONE_CALL, "one call (network and reach)"), (TWO_STEPS, "the network, then the reach")):
-        if name in per:
-            sel = after & (per[name] > 0)
-            if sel.any():
-                paths[label] = {"ticks": int(sel.sum()), "p50_ms": round(float(np.median(tick[sel])) * 1e3, 3),
-                                "p99_ms": round(float(np.percentile(tick[sel], 99)) * 1e3, 3),
-                                "in_slowest_1pct": int(np.count_nonzero(slow & sel))}
+    pulled = np.zeros(n, dtype=bool)
+    pulled[np.asarray(times.pulled, dtype=int) - 1] = True
+    one = per.get(ONE_CALL, np.zeros(n)) > 0
+    for sel, label in ((one & ~pulled, "one call (network and reach)"),
+                       (one & pulled, "one call, steadied or held in it (network, pulls and reach)"),
+                       (per.get(TWO_STEPS, np.zeros(n)) > 0, "the network, then the reach")):
+        sel = after & sel
+        if sel.any():
+            paths[label] = {"ticks": int(sel.sum()), "p50_ms": round(float(np.median(tick[sel])) * 1e3, 3),
+                            "p99_ms": round(float(np.percentile(tick[sel], 99)) * 1e3, 3),
+                            "in_slowest_1pct": int(np.count_nonzero(slow & sel))}
     return {"ticks": n, "skipped_warmup_ticks": skip, "tick": _stats(tick[ran]),
             "tick_after_warmup": {"p50_ms": round(float(np.median(t)) * 1e3, 3),
                                   "p99_ms": round(float(np.percentile(t, 99)) * 1e3, 3),

@@ -253,7 +253,8 @@ def run_bench(checkpoint, realtime_path: str | Path, static_path: str | Path, *,
     net_path = export_network(loaded, Path(work.name) / "network.onnx", phases=K, dynamic_batch=False)
     net = session(net_path)
     net_feed = {k: v for k, v in base_feed.items()
-                if k not in (mm.IN_OFFSETS, mm.IN_REACH_WEIGHT, mm.IN_SMOOTH_PREV, mm.IN_SMOOTH_ALPHA, mm.IN_SIGN_REF)}
+                if k not in (mm.IN_OFFSETS, mm.IN_REACH_WEIGHT, mm.IN_SMOOTH_PREV, mm.IN_SMOOTH_ALPHA, mm.IN_SIGN_REF,
+                             *mm.PULL_INPUTS)}
     net_feed[mm.IN_OFFSETS] = np.repeat(base_feed[mm.IN_OFFSETS], K, axis=0)
 
     def network(i):

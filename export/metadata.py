@@ -41,10 +41,10 @@ def weights_digest(state_dicts) -> str:
 
 def metadata_for(loaded, graph: str, *, batch: str = "1", static_graph: str = "", static_outputs=(),
                  opset: int = 0, producer: str = "", phases: int = 1, reach: dict | None = None,
-                 smoothing: dict | None = None, sign_band: float = 0.0) -> ModelMetadata:
+                 smoothing: dict | None = None, sign_band: float = 0.0, pulls=()) -> ModelMetadata:
     """The metadata of one exported graph of a :class:`model.checkpoint.Loaded`; ``reach`` and
     ``smoothing``: the reach step's and the pose smoothing's settings when the tick graph carries them;
-    ``sign_band``: its sign anchor's band (0: none)."""
+    ``sign_band``: its sign anchor's band (0: none); ``pulls``: the steadying and the hold it carries."""
     norm = {k: np.asarray(v) for k, v in loaded.norm.as_dict().items()}
     digest = weights_digest([loaded.generator.state_dict(), loaded.ik.state_dict(), norm])
     return ModelMetadata(
@@ -68,6 +68,7 @@ def metadata_for(loaded, graph: str, *, batch: str = "1", static_graph: str = ""
         reach=dict(reach or {}),
         smoothing=dict(smoothing or {}),
         sign_band=float(sign_band),
+        pulls=list(pulls),
         config=loaded.config.to_dict(),
     )
 

@@ -146,7 +146,7 @@ def export_model(checkpoint: str | Path | Loaded, out_dir: str | Path, *, dynami
     smoothing = bool(smoothing and reach)
     smooth = SmoothGraph(OPEN_CHORD) if smoothing else None
     smooth_settings = smooth.settings() if smooth is not None else {}
-    tick = TickGraph(network, ReachGraph(**settings) if reach else None, smooth).eval()
+    tick = TickGraph(network, ReachGraph(**settings) if reach else None, smooth, pulls=smoothing).eval()
     _, _, offsets = _example_inputs(cfg, batch=1)
     one = offsets[:1].contiguous()  # one skeleton: the static encoder runs once per calibration
     with torch.no_grad():
@@ -166,13 +166,18 @@ def export_model(checkpoint: str | Path | Loaded, out_dir: str | Path, *, dynami
         prev = torch.zeros(N_JOINTS, 4)
         prev[:, 0] = 1.0
         inputs, names = (*inputs, prev, torch.full((1,), 0.5)), names + [mm.IN_SMOOTH_PREV, mm.IN_SMOOTH_ALPHA]
+        # the pulls (with the smoothing): an example with both on, from the identity pose
+        pose = torch.zeros(N_JOINTS, 4, dtype=torch.float64)
+        pose[:, 0] = 1.0
+        half = torch.full((N_JOINTS,), 0.5, dtype=torch.float64)
+        inputs, names = (*inputs, pose, half, pose.clone(), half.clone()), names + list(mm.PULL_INPUTS)
     ref = torch.zeros(6, 4, dtype=torch.float64)  # the sign anchor of the tick before: none (the identity)
     ref[:, 0] = 1.0
     inputs, names, outputs = (*inputs, ref), names + [mm.IN_SIGN_REF], (*outputs, mm.OUT_SIGN_ANCHOR)
     rt_proto = _to_onnx(tick, (*inputs, *feats), names + s_names, list(outputs), opset)
     rt_meta = metadata_for(loaded, GRAPH_REALTIME, static_graph=static_name, static_outputs=s_names, opset=opset,
                            producer=producer, phases=K, reach=settings, smoothing=smooth_settings,
-                           sign_band=tick.front.sign_band)
+                           sign_band=tick.front.sign_band, pulls=mm.PULLS if smoothing else ())
     rt_bytes = finalized(rt_proto, rt_meta, ort_optimize)
     # The pair replaced together, once both are built: an export stopped or failing half-way leaves the folder's
     # pair as it was (a new static encoder beside an old tick graph is a model that does not load).

@@ -89,7 +89,7 @@ def verify_parity(loaded: Loaded, realtime: Path, static: Path, batch: Path | No
     err = err_phase = err_in = 0.0
     for i in range(len(pos)):
         feed = {mm.IN_WINDOW_POS: pos[i], mm.IN_WINDOW_ROT: rot[i], mm.IN_OFFSETS: offs[None],
-                **dict(zip(names, feats)), **no_sign_anchor(s)}
+                **dict(zip(names, feats)), **no_sign_anchor(s), **no_pulls(s)}
         if reach:
             feed[mm.IN_REACH_WEIGHT] = np.zeros(6)
         if smoothing:
@@ -104,6 +104,8 @@ def verify_parity(loaded: Loaded, realtime: Path, static: Path, batch: Path | No
     reach_err = reach_parity(s, pos, rot, offs, feats, names) if reach else {}
     if smoothing:
         reach_err.update(smoothing_parity(s, pos, rot, offs, feats, names))
+    if mm.IN_STEADY_WEIGHT in graph_inputs:
+        reach_err.update(pull_parity(s, pos, rot, offs, feats, names))
     if batch is not None:
         b = _session(batch)
         B = len(q)
@@ -120,6 +122,11 @@ def verify_parity(loaded: Loaded, realtime: Path, static: Path, batch: Path | No
     if reach_err and not (reach_err["reach_mm"] <= REACH_TOLERANCE_MM and reach_err["reach_deg"] <= REACH_TOLERANCE_DEG):
         raise RuntimeError(f"{Path(realtime).name}: the graph's reach step vs the numpy one: {reach_err['reach_mm']:.3g} mm, "
                            f"{reach_err['reach_deg']:.3g} deg (more than {REACH_TOLERANCE_MM} mm / {REACH_TOLERANCE_DEG} deg)")
+    if "pull_mm" in reach_err and not (reach_err["pull_mm"] <= REACH_TOLERANCE_MM
+                                       and reach_err["pull_deg"] <= REACH_TOLERANCE_DEG):
+        raise RuntimeError(f"{Path(realtime).name}: the graph's steadying and hold, then its reach, vs numpy's: "
+                           f"{reach_err['pull_mm']:.3g} mm, {reach_err['pull_deg']:.3g} deg (more than "
+                           f"{REACH_TOLERANCE_MM} mm / {REACH_TOLERANCE_DEG} deg)")
     out.update(reach_err)
     return out
 
@@ -130,6 +137,60 @@ def no_sign_anchor(session) -> dict[str, np.ndarray]:
     if mm.IN_SIGN_REF not in {i.name for i in session.get_inputs()}:
         return {}
     return {mm.IN_SIGN_REF: shift_ensemble.no_anchor()}
+
+
+def no_pulls(session) -> dict[str, np.ndarray]:
+    """The feed's pulls when the graph has them (format 6): none (no steadying, no hold)."""
+    if mm.IN_STEADY_WEIGHT not in {i.name for i in session.get_inputs()}:
+        return {}
+    identity = quat.identity((N_JOINTS,))
+    return {mm.IN_STEADY_FROM: identity, mm.IN_STEADY_WEIGHT: np.ones(N_JOINTS), mm.IN_HOLD_POSE: identity.copy(),
+            mm.IN_HOLD_WEIGHT: np.zeros(N_JOINTS)}
+
+
+def pull_parity(session, pos: np.ndarray, rot: np.ndarray, offsets: np.ndarray, feats, names) -> dict[str, float]:
+    """The tick graph's reach from the pose it steadied and held (format 6) against the daemon's numpy:
+    ``TrackingState.apply_steady`` and ``CalibrationHold.apply`` on the graph's own network pose, normalised,
+    then ``ReachStep.solve``: the worst joint position (mm) and local rotation (deg), over random
+    weights (steady only, hold only, both; a hold weight of 1 too)."""
+    from tracker_daemon.tracking.calibration_hold import HELD
+    from tracker_daemon.tracking.state import TrackingState
+
+    rng = np.random.default_rng(1)
+    step = ReachStep(np.asarray(offsets, dtype=float))
+    o = np.asarray(offsets, dtype=float)
+    worst_mm = worst_deg = 0.0
+    for i in range(len(pos)):
+        base = {mm.IN_WINDOW_POS: pos[i], mm.IN_WINDOW_ROT: rot[i], mm.IN_OFFSETS: np.asarray(offsets, np.float32)[None],
+                **no_sign_anchor(session), **dict(zip(names, feats)), **_smoothing_off(),
+                mm.IN_REACH_WEIGHT: rng.uniform(0.3, 1.0, 6)}
+        for case in ("steady", "hold", "both", "held"):
+            last = quat.normalize(rng.normal(size=(N_JOINTS, 4)))
+            rest = quat.normalize(rng.normal(size=(N_JOINTS, 4)))
+            sw = np.ones(N_JOINTS)
+            if case in ("steady", "both"):
+                rows = rng.choice(N_JOINTS, 8, replace=False)
+                sw[rows] = rng.uniform(0.25, 0.95, 8)
+            hw = np.zeros(N_JOINTS)
+            if case in ("hold", "both", "held"):
+                hw[HELD] = 1.0 if case == "held" else rng.uniform(0.1, 0.9)
+            feed = {**base, mm.IN_STEADY_FROM: last, mm.IN_STEADY_WEIGHT: sw, mm.IN_HOLD_POSE: rest,
+                    mm.IN_HOLD_WEIGHT: hw}
+            got, net = session.run([mm.OUT_LOCAL, mm.OUT_NETWORK_LOCAL], feed)
+            q = net.astype(float)
+            q = q / np.sqrt(np.add.reduce(q * q, axis=-1))[:, None]  # (Daemon._clean_local)
+            q = TrackingState.apply_steady(q, last, sw)
+            if hw.max() > 0:
+                q = np.array(q)
+                q[HELD] = rest[HELD] if hw[HELD][0] >= 1.0 else quat.slerp(q[HELD], rest[HELD], hw[HELD])
+            want = step.solve(q, pos[i][-1, 0], pos[i][-1], rot[i][-1], feed[mm.IN_REACH_WEIGHT])
+            got = quat.normalize(got.astype(float))
+            root = pos[i][-1, 0]
+            pg = fk.forward_kinematics(got, root, o, PARENTS)[0]
+            pw = fk.forward_kinematics(want, root, o, PARENTS)[0]
+            worst_mm = max(worst_mm, float(np.linalg.norm(pg - pw, axis=-1).max()) * 1000.0)
+            worst_deg = max(worst_deg, float(np.degrees(quat.angle_between(got, want)).max()))
+    return {"pull_mm": worst_mm, "pull_deg": worst_deg}
 
 
 def _smoothing_off() -> dict[str, np.ndarray]:
@@ -145,7 +206,7 @@ def smoothing_parity(session, pos: np.ndarray, rot: np.ndarray, offsets: np.ndar
     worst, prev = 0.0, None
     for i in range(len(pos)):
         feed = {mm.IN_WINDOW_POS: pos[i], mm.IN_WINDOW_ROT: rot[i], mm.IN_OFFSETS: np.asarray(offsets, np.float32)[None],
-                **no_sign_anchor(session),
+                **no_sign_anchor(session), **no_pulls(session),
                 mm.IN_REACH_WEIGHT: np.zeros(6), **dict(zip(names, feats)), **_smoothing_off()}
         raw = session.run([mm.OUT_NETWORK_LOCAL], feed)[0]
         other = dict(feed)
@@ -178,7 +239,7 @@ def reach_parity(session, pos: np.ndarray, rot: np.ndarray, offsets: np.ndarray,
     smoothing = mm.IN_SMOOTH_PREV in {x.name for x in session.get_inputs()}
     for i in range(len(pos)):
         feed = {mm.IN_WINDOW_POS: pos[i], mm.IN_WINDOW_ROT: rot[i], mm.IN_OFFSETS: np.asarray(offsets, np.float32)[None],
-                **no_sign_anchor(session),
+                **no_sign_anchor(session), **no_pulls(session),
                 **dict(zip(names, feats))}
         if smoothing:
             feed.update(_smoothing_off())

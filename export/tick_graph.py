@@ -17,6 +17,10 @@ one ``session.run`` per tick and nothing else of note:
 * optionally the pose smoothing (:class:`SmoothGraph`, the twin of
   ``tracker_daemon/engines/smoothing.py``) on the network's rotations, from the filter's last
   output (inputs ``smooth_prev``, ``smooth_alpha_min``), then
+* optionally the pulls (:class:`PullGraph`): the tracking state's steadying and the calibration
+  hold, the twins of ``TrackingState.steady`` and ``CalibrationHold.apply``, on the filtered pose
+  (inputs ``steady_from``, ``steady_weight``, ``hold_pose``, ``hold_weight``), so that a tick whose pose
+  they change is one call too; then
 * optionally the reach step (``export/reach_graph.py``, the twin of
   ``tracker_daemon/engines/reach.py``): the hands, feet and head on the window's last frame's
   sensor joints, with the per-sensor weights the daemon eases (input ``reach_weight``).
@@ -252,6 +256,45 @@ class SmoothGraph(nn.Module):
         return torch.where(alpha_min >= 1.0, local, out)
 
 
+def _raw(raw: torch.Tensor, *_: torch.Tensor) -> torch.Tensor:
+    """The pulls' If when none is on: the network's rotations as the reach takes them."""
+    return raw.clone()
+
+
+class PullGraph(nn.Module):
+    """The daemon's two changes to the network's pose before the reach, float64, with the reach's own slerp
+    (``ReachGraph._slerp``, the twin of ``quat.slerp``): local (J, 4) float32 (the filtered pose),
+    steady_from (J, 4), steady_weight (J,), hold_pose (J, 4), hold_weight (J,) -> (J, 4) float64.
+
+    * the steadying (``TrackingState.steady``): each joint ``slerp(steady_from, q, steady_weight)``, q where
+      the weight is 1 or more;
+    * then the hold (``CalibrationHold.apply``): each joint ``slerp(that, hold_pose, hold_weight)``,
+      ``hold_pose`` itself from a weight of 1, untouched at 0;
+
+    q is the network's pose normalised as the daemon cleans it (``Daemon._clean_local``). With every
+    weight neutral (the usual tick) an ONNX If skips it all and the rotations go to the reach as they came,
+    bit for bit the graph without the pulls."""
+
+    def __init__(self, reach: nn.Module) -> None:
+        super().__init__()
+        self.__dict__["reach"] = reach  # (its slerp; registered once, as the tick graph's reach)
+
+    def forward(self, local: torch.Tensor, steady_from: torch.Tensor, steady_weight: torch.Tensor,
+                hold_pose: torch.Tensor, hold_weight: torch.Tensor) -> torch.Tensor:
+        raw = local.to(torch.float64)
+        on = torch.logical_or(torch.amin(steady_weight, dim=0) < 1.0, torch.amax(hold_weight, dim=0) > 0.0)
+        return torch.cond(on, self._pull, _raw, (raw, steady_from, steady_weight, hold_pose, hold_weight))
+
+    def _pull(self, raw: torch.Tensor, steady_from: torch.Tensor, steady_weight: torch.Tensor,
+              hold_pose: torch.Tensor, hold_weight: torch.Tensor) -> torch.Tensor:
+        q = raw / torch.sqrt(torch.sum(raw * raw, dim=-1, keepdim=True))
+        t = steady_weight.reshape(-1, 1)
+        q = torch.where(t >= 1.0, q, self.reach._slerp(steady_from, q, t))
+        h = hold_weight.reshape(-1, 1)
+        held = torch.where(h >= 1.0, hold_pose, self.reach._slerp(q, hold_pose, h))
+        return torch.where(h <= 0.0, q, held)
+
+
 class TickGraph(nn.Module):
     """window_pos (W, 6, 3), window_rot (W, 6, 4) float64, offsets (1, J, 3) and the static
     terms -> local_rotations (J, 4), dq (J, 8) (the blend), phase_dq and generator_dq
@@ -266,25 +309,32 @@ class TickGraph(nn.Module):
     weights, smooth_prev (J, 4) and smooth_alpha_min (1,) float32; the network's rotations are
     filtered before the reach, and network_local_rotations is the filtered pose.
 
+    With ``pulls`` (only beside the reach and the smoothing): four more inputs after the smoothing's,
+    steady_from (J, 4), steady_weight (J,), hold_pose (J, 4), hold_weight (J,) float64 (:class:`PullGraph`),
+    on the filtered pose before the reach.
+
     Last of its own inputs, always: sign_ref (6, 4) float64, the anchor of the window's sign convention
     from the tick before (the identity at the first: ``shift_ensemble.anchored_sign``); and last of
     the outputs, sign_anchor (6, 4) float64, this tick's, for the next."""
 
     def __init__(self, network: RealtimeGraph, reach: nn.Module | None = None,
-                 smooth: SmoothGraph | None = None) -> None:
+                 smooth: SmoothGraph | None = None, pulls: bool = False) -> None:
         super().__init__()
         if smooth is not None and reach is None:
             raise ValueError("tick graph: the pose smoothing comes only with the reach step")
+        if pulls and smooth is None:
+            raise ValueError("tick graph: the pulls come only with the reach step and the smoothing")
         self.network = network
         self.phases = network.phases
         self.front = PhaseFront(network.window, network.phases)
         self.back = BlendBack(network.phases)
         self.reach = reach
         self.smooth = smooth
+        self.pulls = PullGraph(reach) if pulls else None
 
     def forward(self, window_pos: torch.Tensor, window_rot: torch.Tensor, offsets: torch.Tensor,
                 *rest: torch.Tensor):
-        own = (self.reach is not None) + 2 * (self.smooth is not None) + 1
+        own = (self.reach is not None) + 2 * (self.smooth is not None) + 4 * (self.pulls is not None) + 1
         extra, static = rest[:own], rest[own:]
         q, d, anchor = self.front(window_pos, window_rot, extra[-1])
         q, d = q.to(torch.float32), d.to(torch.float32)
@@ -295,5 +345,6 @@ class TickGraph(nn.Module):
             return local, dq, est, gen, q, d, anchor
         if self.smooth is not None:
             local = self.smooth(local, extra[1], extra[2])
-        reached = self.reach(local, window_pos[-1], window_rot[-1], offsets[0], extra[0]).to(torch.float32)
+        pose = local if self.pulls is None else self.pulls(local, *extra[3:7])
+        reached = self.reach(pose, window_pos[-1], window_rot[-1], offsets[0], extra[0]).to(torch.float32)
         return reached, dq, est, gen, q, d, local, anchor

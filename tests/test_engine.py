@@ -74,17 +74,24 @@ def test_refuses_wrong_sparse_joints_format_and_skeleton(onnx_model, tmp_path):
     path = _copy_with(onnx_model, tmp_path, sparse_joints=[0, 16, 20, 4, 8, 11])
     assert _refusal(path) == ("sparseposer.onnx: metadata field 'sparse_joints' expected [0, 16, 20, 4, 8, 12], "
                               "found [0, 16, 20, 4, 8, 11]")
-    path = _copy_with(onnx_model, tmp_path, format_version="6")
+    path = _copy_with(onnx_model, tmp_path, format_version="7")
     msg = _refusal(path)
-    assert msg == ("sparseposer.onnx: metadata field 'format_version' expected one of 2, 3, 4, 5, found 6 "
+    assert msg == ("sparseposer.onnx: metadata field 'format_version' expected one of 2, 3, 4, 5, 6, found 7 "
                    "(unknown format version)")
     path = _copy_with(onnx_model, tmp_path, format_version="1")  # an export from before the tick graph
-    assert _refusal(path) == ("sparseposer.onnx: metadata field 'format_version' expected one of 2, 3, 4, 5, found 1 "
+    assert _refusal(path) == ("sparseposer.onnx: metadata field 'format_version' expected one of 2, 3, 4, 5, 6, found 1 "
                               "(an export of an older version: re-export the checkpoint with sparseposer-export)")
     path = _copy_with(onnx_model, tmp_path, sign_band="1.5")  # the sign anchor's band (format 5)
     assert _refusal(path) == "sparseposer.onnx: metadata field 'sign_band' expected in [0, 1), found 1.5"
     path = _copy_with(onnx_model, tmp_path, sign_band="0.0")  # a graph with sign_ref, metadata saying none
     assert "graph inputs" in _refusal(path) and "sign_ref" in _refusal(path)
+    path = _copy_with(onnx_model, tmp_path, pulls=["hold"])  # the steadying and the hold (format 6)
+    assert _refusal(path) == "sparseposer.onnx: metadata field 'pulls' expected ['steady', 'hold'], found ['hold']"
+    path = _copy_with(onnx_model, tmp_path, pulls=[])  # a graph with the pulls' inputs, metadata saying none
+    assert "graph inputs" in _refusal(path) and "steady_weight" in _refusal(path) and "'pulls' []" in _refusal(path)
+    path = _copy_with(onnx_model, tmp_path, smoothing={}, pulls=["steady", "hold"])
+    assert _refusal(path) == ("sparseposer.onnx: metadata field 'pulls' expected [] (the pulls come only with the "
+                              "reach step and the smoothing in the graph), found ['steady', 'hold']")
     path = _copy_with(onnx_model, tmp_path, smoothing={"open_chord": 0.05}, reach={})
     assert _refusal(path) == ("sparseposer.onnx: metadata field 'smoothing' expected {} (the pose smoothing comes "
                               "only with the reach step in the graph), found {'open_chord': 0.05}")
@@ -127,8 +134,8 @@ def test_refuses_a_reach_field_that_does_not_match_the_graph(onnx_model, tmp_pat
     """Metadata 'reach' and the graph's reach_weight input go together (a file edited or mixed up)."""
     has_reach = bool(OnnxPoseEngine(onnx_model["dir"]).reach_settings)
     settings = {"legs": True, "head_passes": 3, "twist_share": 0.5}
-    # (without the reach the smoothing goes too: it comes only with the reach, a refusal of its own)
-    msg = _refusal(_copy_with(onnx_model, tmp_path, reach={} if has_reach else settings, smoothing={}))
+    # (without the reach the smoothing and the pulls go too: they come only with the reach, refusals of their own)
+    msg = _refusal(_copy_with(onnx_model, tmp_path, reach={} if has_reach else settings, smoothing={}, pulls=[]))
     assert msg.startswith("sparseposer.onnx: graph inputs [") and msg.endswith("(files from different exports?)")
     assert ("'reach_weight'" in msg.split(" do not match ")[0]) == has_reach  # the input without its metadata
     assert "metadata 'reach' " + ("{}" if has_reach else json.dumps(settings)) in msg

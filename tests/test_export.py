@@ -299,13 +299,19 @@ def test_files_pass_the_checker_and_are_self_contained(onnx_model, loaded, tmp_p
     # Reshapes more).
     K = read_metadata(d / mm.REALTIME_FILE).phases
     fixed = onnx.load(str(export_network(loaded, tmp_path / "network.onnx", phases=K, dynamic_batch=False)))
-    assert _count_nodes(rt.graph) - len(fixed.graph.node) < 120 + (600 if reach else 0)
+    # The pulls (format 6: the steadying and the hold before the reach) are an If of their own, whose branch
+    # (72 nodes: the normalisation and two slerps) only the ticks they change run: < 80 more.
+    pulls = bool(read_metadata(d / mm.REALTIME_FILE).pulls)
+    assert _count_nodes(rt.graph) - len(fixed.graph.node) < 120 + (600 if reach else 0) + (80 if pulls else 0)
     if reach:  # the solve's If (every weight 0), and inside it the shoulder turn's, the two easings' and the two
-        assert _count_ops(rt.graph, "If") == 6  # swings' (directions exactly opposite)
+        assert _count_ops(rt.graph, "If") == 6 + pulls  # swings' (directions exactly opposite); the pulls' own
     assert reach == any(n.op_type == "If" for n in rt.graph.node)  # every weight 0: the solve skipped
     assert [i.name for i in rt.graph.input][:3] == [mm.IN_WINDOW_POS, mm.IN_WINDOW_ROT, mm.IN_OFFSETS]
     assert [o.name for o in rt.graph.output] == [*(mm.REACH_TICK_OUTPUTS if reach else mm.TICK_OUTPUTS), mm.OUT_SIGN_ANCHOR]
-    assert [i.name for i in rt.graph.input][3 + (reach and 1) + (2 if read_metadata(d / mm.REALTIME_FILE).smoothing else 0)] \
+    own = 3 + (reach and 1) + (2 if read_metadata(d / mm.REALTIME_FILE).smoothing else 0)
+    if pulls:  # after the smoothing's, before the sign anchor
+        assert [i.name for i in rt.graph.input][own : own + 4] == list(mm.PULL_INPUTS)
+    assert [i.name for i in rt.graph.input][own + 4 * pulls] \
         == mm.IN_SIGN_REF  # the last of the tick's own inputs, before the static encoder's
     assert [i.name for i in net.graph.input][:3] == [mm.IN_Q_SPARSE, mm.IN_DISPLACEMENT, mm.IN_OFFSETS]
     assert [o.name for o in net.graph.output] == [mm.OUT_DQ, mm.OUT_GENERATOR_DQ]

@@ -250,16 +250,22 @@ class _NetworkOnly:
 
 def test_the_daemon_hands_the_reach_to_the_graph_and_keeps_numpy_where_a_limb_is_steadied(reach_model):
     """The bundled varied log (short tracker losses in it): the daemon's frames with the reach in the
-    graph are those with the numpy reach; the graph's serve every tick where all devices track."""
+    graph are those with the numpy reach. The graph's serve every tick (it steadies and holds the pose
+    itself); one without the pulls (format 5 and older) every tick where all devices track."""
     out, _ = reach_model
     graph, g_frames = _replay(OnnxPoseEngine(out))
+    old = OnnxPoseEngine(out)
+    old.pulls_in_graph = False  # (the graph without them: with them neutral, that graph bit for bit)
+    older, o_frames = _replay(old)
     numpy_, n_frames = _replay(_NetworkOnly(OnnxPoseEngine(out)))
     assert graph.reach_in_graph and not numpy_.reach_in_graph
     assert numpy_.reach_graph_ticks == 0
     n = len(g_frames)
-    assert n == len(n_frames) and 0.8 * n < graph.reach_graph_ticks < n  # the losses: numpy's solve
-    err = max(float(np.abs(a - b).max()) for a, b in zip(g_frames, n_frames) if a is not None)
-    assert err < 1e-4  # metres: the same body (float32 rotations on the wire)
+    assert n == len(n_frames) == len(o_frames) and graph.reach_graph_ticks == n > graph.pulled_ticks > 0
+    assert 0.8 * n < older.reach_graph_ticks < n and older.pulled_ticks == 0  # the losses: the reach after
+    for frames in (g_frames, o_frames):
+        err = max(float(np.abs(a - b).max()) for a, b in zip(frames, n_frames) if a is not None)
+        assert err < 1e-4  # metres: the same body (float32 rotations on the wire)
     off, _ = _replay(OnnxPoseEngine(out), reach=False)
     assert not off.reach_in_graph and off.reach_graph_ticks == 0 and off.reach is None
 

@@ -119,13 +119,21 @@ def _failing_reach_graph(path):
     return path
 
 
+def _without_pulls(engine: OnnxPoseEngine) -> OnnxPoseEngine:
+    """The bundled model as the daemon sees a tick graph of format 5 and older: no steadying or hold in it
+    (with their inputs neutral, the graph is that one bit for bit: export/parity.py)."""
+    engine.pulls_in_graph = False
+    return engine
+
+
 def test_the_daemon_reaches_from_a_steadied_pose_through_the_reach_graph(tmp_path, caplog):
     """Where the tracking state or the calibration hold changed the engine's pose (the varied log's short
-    losses and its T-pose), the engine graph's reach (from its own pose) does not serve: the daemon reaches
-    from the changed pose through the shipped reach graph, one session.run, not numpy's step. The same
-    frames as numpy's; a graph with other settings, or none, leaves numpy's step."""
-    graph, g_frames = _replay(OnnxPoseEngine())  # the bundled model
-    numpy_, n_frames = _replay(OnnxPoseEngine(), reach_graph=None)
+    losses and its T-pose), the reach of an engine graph without the pulls (format 5 and older: from its own
+    pose) does not serve: the daemon reaches from the changed pose through the shipped reach graph, one
+    session.run, not numpy's step. The same frames as numpy's; a graph with other settings, or none, leaves
+    numpy's step."""
+    graph, g_frames = _replay(_without_pulls(OnnxPoseEngine()))
+    numpy_, n_frames = _replay(_without_pulls(OnnxPoseEngine()), reach_graph=None)
     n = len(g_frames)
     assert graph.reach_after is not None and numpy_.reach_after is None and numpy_.reach_after_ticks == 0
     assert graph.reach_graph_ticks == numpy_.reach_graph_ticks < n
@@ -134,13 +142,15 @@ def test_the_daemon_reaches_from_a_steadied_pose_through_the_reach_graph(tmp_pat
     assert err < 1e-6  # metres
 
     # a reach graph that solves with other settings (exported before the reach step changed): numpy's step
-    d, _ = _replay(OnnxPoseEngine(), reach_graph=_reach_graph_with(tmp_path / "other.onnx", head_passes=2))
+    d, _ = _replay(_without_pulls(OnnxPoseEngine()), reach_graph=_reach_graph_with(tmp_path / "other.onnx",
+                                                                                    head_passes=2))
     assert d.reach_after is None and d.reach_after_ticks == 0 and d.reach_graph_ticks == graph.reach_graph_ticks
 
     # a graph that loads, has the settings, and fails in onnxruntime on every run: numpy's step, the same
     # frames, said once
     with caplog.at_level(logging.WARNING):
-        d, f_frames = _replay(OnnxPoseEngine(), reach_graph=_failing_reach_graph(tmp_path / "failing.onnx"))
+        d, f_frames = _replay(_without_pulls(OnnxPoseEngine()),
+                              reach_graph=_failing_reach_graph(tmp_path / "failing.onnx"))
     assert d.reach_after is not None and d.reach_after_ticks == 0
     assert max(float(np.abs(a - b).max()) for a, b in zip(f_frames, n_frames) if a is not None) < 1e-9
     said = [r.getMessage() for r in caplog.records if "the reach graph failed" in r.getMessage()]
@@ -148,7 +158,7 @@ def test_the_daemon_reaches_from_a_steadied_pose_through_the_reach_graph(tmp_pat
     assert said[0].endswith("); numpy's reach step instead (reported once)") and "\n" not in said[0]
     caplog.clear()
     with caplog.at_level(logging.WARNING):
-        d, frames = _replay(OnnxPoseEngine(), reach_graph=REACH_GRAPH.with_name("none.onnx"))
+        d, frames = _replay(_without_pulls(OnnxPoseEngine()), reach_graph=REACH_GRAPH.with_name("none.onnx"))
     assert d.reach_after is None and d.reach_after_ticks == 0 and "none.onnx: no reach graph there" in caplog.text
     assert len(frames) == n
     off, _ = _replay(OnnxPoseEngine(), reach=False)
@@ -179,3 +189,46 @@ def test_the_reach_session_answers_a_new_array_each_solve_and_names_a_wrong_shap
     onnx.save(m, str(bad))
     with pytest.raises(ReachGraphError, match="renamed.onnx: outputs something_else, expected local_rotations"):
         ReachSession(bad)
+
+
+def test_the_bundled_model_steadies_and_holds_in_its_own_graph_every_tick_one_call():
+    """The bundled model's tick graph (format 6) also does the tracking state's steadying and the calibration
+    hold before its reach: on the varied log (its T-pose, its short losses) every tick is one call, and the
+    frames are those of the daemon's own steps then the reach graph (to well under a micrometre)."""
+    eng = OnnxPoseEngine()
+    assert eng.pulls_in_graph and eng.metadata.format_version == 6
+    one, o_frames = _replay(eng)
+    two, t_frames = _replay(_without_pulls(OnnxPoseEngine()))
+    n = len(o_frames)
+    assert one.pulls_in_graph and not two.pulls_in_graph
+    assert one.reach_after_ticks == 0 and one.reach_graph_ticks == n  # every tick: the engine's one call
+    assert one.pulled_ticks == two.reach_after_ticks > 50  # the ticks the daemon had steadied or held
+    err = max(float(np.abs(a - b).max()) for a, b in zip(o_frames, t_frames) if a is not None)
+    assert err < 1e-6, err  # metres
+
+
+class _NaNRowOnPulls(OnnxPoseEngine):
+    """The bundled model answering one NaN row in the network's pose on every other tick it is asked to
+    steady or hold: what the daemon must then do itself (the pulls and the reach graph, from the pose
+    cleaned with the last good rows; every other one, so that there is a last good pose from the start)."""
+
+    spoiled = pulled = 0
+
+    def infer_reach(self, sparse_pos, sparse_rot, reach_weight, steady=None, hold=None):
+        net, reached = super().infer_reach(sparse_pos, sparse_rot, reach_weight, steady, hold)
+        if steady is not None or hold is not None:
+            self.pulled += 1
+            if self.pulled % 2 == 0:
+                net = net.copy()
+                net[7] = np.nan
+                self.spoiled += 1
+        return net, reached
+
+
+def test_a_pulled_tick_whose_network_pose_had_rows_replaced_is_reached_by_the_daemon():
+    eng = _NaNRowOnPulls()
+    d, frames = _replay(eng)
+    assert eng.spoiled > 50  # the graph's answer from a pose with a NaN row is not sent:
+    assert d.reach_after_ticks == eng.spoiled  # the daemon's own steps, then the reach graph, instead
+    assert d.pulled_ticks == eng.pulled - eng.spoiled
+    assert all(f is not None and np.isfinite(f).all() for f in frames)

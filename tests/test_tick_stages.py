@@ -33,8 +33,10 @@ def test_every_stage_of_a_fast_bench_is_timed_and_they_add_up_to_the_tick(tmp_pa
     assert rep["stages"]["rest"]["mean_us"] >= 0
     # the bench's own tick p50 and this report's agree (the same ticks, the daemon's own clock)
     assert abs(rep["tick"]["p50_us"] / 1000 - res["tick_ms"]["p50"]) <= 0.01
-    paths = rep["by_path"]  # every tick took one path or the other (the reach after the engine on the second)
-    assert rep["stages"]["reach after the engine"]["n"] == rep["stages"]["engine.infer"]["n"]
+    paths = rep["by_path"]  # every tick took one path: with the shipped model (format 6), one call each
+    assert "engine.infer" not in rep["stages"] and "reach after the engine" not in rep["stages"]
+    assert rep["stages"]["engine.infer_reach"]["n"] == n
     assert sum(p["ticks"] for p in paths.values()) == n
+    assert paths["one call, steadied or held in it (network, pulls and reach)"]["ticks"] > 0  # the log's T-pose
     assert sum(p["in_slowest_1pct"] for p in paths.values()) == rep["tick_after_warmup"]["slowest_1pct_ticks"]
     assert "tick p50" in r.stdout and "the slowest 1 %" in r.stdout

@@ -9,7 +9,8 @@ One tick (:meth:`Daemon.step`):
 5. the pose engine: the window -> local rotations of the current frame; while the user still
    stands in the calibration T-pose, that pose (:mod:`tracker_daemon.tracking.calibration_hold`);
    then the reach step (:mod:`tracker_daemon.engines.reach`), in the engine's graph; where the tracking
-   state or the hold changed the engine's pose, from that pose through the shipped reach graph
+   state or the hold changes the engine's pose, the graph does those too (format 6: still one call);
+   with an older graph, from the changed pose through the shipped reach graph
    (:mod:`tracker_daemon.engines.reach_session`), or numpy's step where that graph is not usable;
 6. build the :class:`BodyFrame`: root (Hips) position from the pelvis sensor,
    world transforms by FK with the calibrated offsets, the head from the HMD;
@@ -203,7 +204,10 @@ class Daemon:
         self.reach_in_graph = self.reach is not None and getattr(self.engine, "reach_settings", None) == \
             self.reach.settings()
         self._check_reach_graph()
+        # the engine's graph steadies and holds the pose before its reach too (format 6): every tick one call
+        self.pulls_in_graph = self.reach_in_graph and bool(getattr(self.engine, "pulls_in_graph", False))
         self.reach_graph_ticks = 0  # ticks sent with the engine graph's reach
+        self.pulled_ticks = 0  # of those, ticks whose pose the graph steadied or held before it
         self.reach_after_ticks = 0  # ticks reached from a steadied pose through the reach graph (not numpy)
         self.ring.reset()
         self._last_good = None
@@ -234,12 +238,20 @@ class Daemon:
         if self.reach is not None:  # the easing weights, per sensor, from who is tracking now
             weight = self.reach.update(ok)
         held = self.hold is not None and self.hold.update(fed_p, bool(ok.all())) > 0.0
+        pulled = False  # the graph steadied and held the pose itself, with these weights
+        steady_w = None
         try:
-            # the network and the reach (on the window's last frame: fed_p, fed_q) in one call, unless
-            # the pose changes before the reach (the tracking state steadies it, or the calibration pose
-            # holds): then the reach is numpy's, after that
+            # the network and the reach (on the window's last frame: fed_p, fed_q) in one call; where the
+            # pose changes before the reach (the tracking state steadies it, or the calibration pose
+            # holds), in that call too if the graph does those (format 6), else the reach after it
             if self.reach_in_graph and not held and not self.tracking.may_steady(self._last_local):
                 local, reached = self.engine.infer_reach(wp, wq, weight)
+            elif self.reach_in_graph and self.pulls_in_graph:
+                steady_w = self.tracking.steady_weights(self._last_local)
+                local, reached = self.engine.infer_reach(
+                    wp, wq, weight, steady=None if steady_w is None else (self._last_local, steady_w),
+                    hold=(self.hold.rest_local, self.hold.joint_weights()) if held else None)
+                pulled = True
             else:
                 local = self.engine.infer(wp, wq)
             local = np.asarray(local, dtype=float)
@@ -254,19 +266,29 @@ class Daemon:
             local, intact = self._clean_local(local)
         if local is not None:
             try:
-                steadied = self.tracking.steady(local, self._last_local)
-                if held:
-                    steadied = self.hold.apply(steadied)
-                if self.reach is None:
-                    local = steadied
-                elif reached is not None and intact and (steadied is local or np.array_equal(steadied, local)) \
-                        and _unit_rows(reached):
-                    # the graph reached from the network's pose itself: right whenever steady left it as it
-                    # was (every sensor tracking and let go); otherwise the numpy solve from the steadied one
+                if pulled and intact and _unit_rows(reached):
+                    # the graph reached from the pose it steadied and held itself
                     local = reached / np.linalg.norm(reached, axis=-1, keepdims=True)
                     self.reach_graph_ticks += 1
-                else:  # hands, feet and head exactly where their devices are
-                    local = self._reach_from(steadied, fed_p, fed_q, weight)
+                    self.pulled_ticks += 1
+                else:
+                    if pulled:  # (its answer unusable: the network's pose had rows replaced) the same steps here
+                        steadied = local if steady_w is None else \
+                            self.tracking.apply_steady(local, self._last_local, steady_w)
+                    else:
+                        steadied = self.tracking.steady(local, self._last_local)
+                    if held:
+                        steadied = self.hold.apply(steadied)
+                    if self.reach is None:
+                        local = steadied
+                    elif not pulled and reached is not None and intact and \
+                            (steadied is local or np.array_equal(steadied, local)) and _unit_rows(reached):
+                        # the graph reached from the network's pose itself: right whenever steady left it as it
+                        # was (every sensor tracking and let go); otherwise the reach from the steadied one
+                        local = reached / np.linalg.norm(reached, axis=-1, keepdims=True)
+                        self.reach_graph_ticks += 1
+                    else:  # hands, feet and head exactly where their devices are
+                        local = self._reach_from(steadied, fed_p, fed_q, weight)
             except Exception as e:  # the body must not stop on a numerical corner case: the last good pose
                 self._report_bad("post", f"the reach step failed ({type(e).__name__}: {e}); holding the last pose")
                 local = None

@@ -32,6 +32,13 @@ Three graphs make one model (see ``benchmarks/inference.md``):
   With the sign anchor (metadata ``sign_band`` > 0, ``shift_ensemble.anchored_sign``), one more input,
   last of the graph's own, ``sign_ref`` (6, 4) float64 (the tick before's anchor; the identity at
   the first), and one more output, last, ``sign_anchor`` (6, 4) float64, this tick's.
+  With the pulls in the graph (metadata ``pulls``: ``["steady", "hold"]``, only beside the reach and the
+  smoothing), four more inputs after the smoothing's: ``steady_from`` (J, 4) and ``steady_weight`` (J,),
+  float64, the tracking state's steadying (``TrackingState.steady``: each joint slerped from
+  ``steady_from`` to the network's rotation by its weight; 1: the network's), and ``hold_pose`` (J, 4)
+  and ``hold_weight`` (J,), float64, the calibration hold (``CalibrationHold.apply``: each joint slerped
+  towards ``hold_pose`` by its weight; 0: none), both on the network's filtered pose before the reach,
+  as the daemon does them; with every weight neutral the graph is the one without them, bit for bit.
   ``phases`` K is the shift ensemble (tracker_daemon/engines/shift_ensemble.py): K
   phase windows, their estimates blended in the graph; K = 1 is the paper's plain
   inference.
@@ -43,7 +50,8 @@ Three graphs make one model (see ``benchmarks/inference.md``):
 
 Format version 2 is the one with the tick graph, 3 the one whose tick graph may carry the reach
 step, 4 the one whose tick graph may also carry the pose smoothing, 5 the one whose tick graph holds its
-sign convention from tick to tick (all four read); version-1 files
+sign convention from tick to tick, 6 the one whose tick graph may also steady and hold the pose before
+the reach (all five read); version-1 files
 (the network as the real-time graph) are refused: re-export the checkpoint with ``sparseposer-export``.
 """
 from __future__ import annotations
@@ -64,14 +72,17 @@ from tracker_daemon.kinematics.skeleton import (
 )
 
 FORMAT = "sparseposer-onnx"
+# 6: the tick graph may steady and hold the pose before the reach (inputs steady_from, steady_weight,
+# hold_pose, hold_weight, metadata field pulls; 5 and older: the daemon does both in numpy, then the reach
+# graph, on the ticks that need them);
 # 5: the tick graph's sign convention is anchored and held (input sign_ref, output sign_anchor, metadata
 # field sign_band; 4 and older: each window canonical at its own last frame, still read);
 # 4: the tick graph may carry the pose smoothing (inputs smooth_prev, smooth_alpha_min, metadata field
 # smoothing); 3: the reach step (input reach_weight, metadata field reach), no smoothing (still read: the
 # pose goes unsmoothed); 2: neither (still read: the daemon runs the reach in numpy after it);
 # 1: the network as the real-time graph (refused)
-FORMAT_VERSION = 5
-SUPPORTED_FORMAT_VERSIONS = (2, 3, 4, 5)
+FORMAT_VERSION = 6
+SUPPORTED_FORMAT_VERSIONS = (2, 3, 4, 5, 6)
 
 GRAPH_REALTIME = "realtime"
 GRAPH_STATIC = "static_encoder"
@@ -105,6 +116,13 @@ SMOOTHING_SETTINGS = ("open_chord",)  # the keys of metadata ``smoothing`` (and,
 # with the sign anchor in the tick graph (metadata ``sign_band``)
 IN_SIGN_REF = "sign_ref"
 OUT_SIGN_ANCHOR = "sign_anchor"
+# with the pulls in the tick graph (metadata ``pulls``)
+IN_STEADY_FROM = "steady_from"
+IN_STEADY_WEIGHT = "steady_weight"
+IN_HOLD_POSE = "hold_pose"
+IN_HOLD_WEIGHT = "hold_weight"
+PULL_INPUTS = (IN_STEADY_FROM, IN_STEADY_WEIGHT, IN_HOLD_POSE, IN_HOLD_WEIGHT)
+PULLS = ["steady", "hold"]  # the metadata's ``pulls``: the two, in their order
 # the network graph (offline, dynamic batch): outputs OUT_DQ and OUT_GENERATOR_DQ
 IN_Q_SPARSE = "q_sparse"
 IN_DISPLACEMENT = "displacement"
@@ -139,6 +157,7 @@ class ModelMetadata:
     reach: dict[str, Any] = field(default_factory=dict)  # realtime: the reach step's settings in the graph ({}: none)
     smoothing: dict[str, Any] = field(default_factory=dict)  # realtime: the pose smoothing's settings ({}: none)
     sign_band: float = 0.0  # realtime: the sign anchor's band (0: none, each window canonical at its last frame)
+    pulls: list[str] = field(default_factory=list)  # realtime: ["steady", "hold"] in the graph ([]: none)
     config: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, str] = field(default_factory=dict)  # any other metadata_props, as found
 
@@ -168,6 +187,7 @@ class ModelMetadata:
             "reach": json.dumps(self.reach, sort_keys=True),
             "smoothing": json.dumps(self.smoothing, sort_keys=True),
             "sign_band": repr(float(self.sign_band)),
+            "pulls": json.dumps(list(self.pulls)),
             "config": json.dumps(self.config, sort_keys=True),
         }
         props.update({k: v for k, v in self.extra.items() if k not in props})
@@ -193,7 +213,7 @@ class ModelMetadata:
         known = {"format", "format_version", "graph", "batch", "joint_names", "parents", "reference_offsets",
                  "sparse_joints", "sparse_joint_names", "window", "fps", "future_frames", "model_version",
                  "training_split_hash", "static_graph", "static_outputs", "opset", "producer", "config", "phases",
-                 "reach", "smoothing", "sign_band"}
+                 "reach", "smoothing", "sign_band", "pulls"}
         return cls(
             graph=_parse(props, "graph", str, source),
             joint_names=_parse(props, "joint_names", _json_list(str), source),
@@ -215,6 +235,7 @@ class ModelMetadata:
             reach=_parse(props, "reach", _json_dict, source) if props.get("reach") else {},  # absent: none
             smoothing=_parse(props, "smoothing", _json_dict, source) if props.get("smoothing") else {},
             sign_band=_parse(props, "sign_band", float, source) if props.get("sign_band") else 0.0,
+            pulls=_parse(props, "pulls", _json_list(str), source) if props.get("pulls") else [],
             config=_parse(props, "config", _json_dict, source) if props.get("config") else {},
             extra={k: v for k, v in props.items() if k not in known},
         )
@@ -294,6 +315,12 @@ class ModelMetadata:
             power = self.smoothing.get("root_power", 1.0)
             if not isinstance(power, (int, float)) or not 0.0 < float(power) <= 10.0:
                 raise bad("smoothing", "root_power in (0, 10]", repr(power))
+        if self.pulls:
+            if list(self.pulls) != PULLS:
+                raise bad("pulls", PULLS, list(self.pulls))
+            if not (self.reach and self.smoothing):
+                raise bad("pulls", "[] (the pulls come only with the reach step and the smoothing in the graph)",
+                          list(self.pulls))
         if self.sign_band:
             if self.graph != GRAPH_REALTIME:
                 raise bad("sign_band", "0 (only the tick graph holds its sign convention)", self.sign_band)

@@ -26,7 +26,10 @@
   ``engines/smoothing.py``) filters the network's rotations from one tick to the next before the
   reach: the engine keeps the filter's last output and feeds it back (``smoothing``, the
   constructor's knob: 0 off, 0.5 the default; ``set_skeleton`` starts it afresh). ``outputs``,
-  ``infer_dq`` and ``network_input`` run unfiltered and leave the filter as it was.
+  ``infer_dq`` and ``network_input`` run unfiltered and leave the filter as it was;
+* a file whose tick graph also carries the pulls (metadata ``pulls``, format 6: ``pulls_in_graph``)
+  takes in ``infer_reach`` the tracking state's steadying and the calibration hold (``steady``,
+  ``hold``: a pose and each joint's weight) and reaches from the pose they make, in the same call.
 
 onnxruntime runs single-threaded by default (``threads=1``) so that the engine
 coexists with SteamVR and a game; ``threads`` raises the intra-op thread count.
@@ -48,11 +51,15 @@ import numpy as np
 from tracker_daemon.engines.metadata import (
     GRAPH_REALTIME,
     GRAPH_STATIC,
+    IN_HOLD_POSE,
+    IN_HOLD_WEIGHT,
     IN_OFFSETS,
     IN_REACH_WEIGHT,
     IN_SIGN_REF,
     IN_SMOOTH_ALPHA,
     IN_SMOOTH_PREV,
+    IN_STEADY_FROM,
+    IN_STEADY_WEIGHT,
     IN_WINDOW_POS,
     IN_WINDOW_ROT,
     OUT_DISPLACEMENT,
@@ -237,14 +244,21 @@ class OnnxPoseEngine:
         if self.sign_band:
             _check_io(self._rt, path, IN_SIGN_REF, (S, 4), dtype="double")
             _check_io(self._rt, path, OUT_SIGN_ANCHOR, (S, 4), "output", dtype="double")
+        # the steadying and the hold in the graph too (format 6): every tick one call
+        self.pulls_in_graph = self._pull_inputs = bool(meta.pulls)
+        if self._pull_inputs:
+            for name, shape in ((IN_STEADY_FROM, (J, 4)), (IN_STEADY_WEIGHT, (J,)), (IN_HOLD_POSE, (J, 4)),
+                                (IN_HOLD_WEIGHT, (J,))):
+                _check_io(self._rt, path, name, shape, dtype="double")
         self._static_names = [o.name for o in self._st.get_outputs()]
         rt_inputs = {i.name for i in self._rt.get_inputs()}
         missing = [n for n in self._static_names if n not in rt_inputs]
-        n_own = 3 + (self.reach_settings is not None) + 2 * (self.smoothing_settings is not None) + bool(self.sign_band)
+        n_own = 3 + (self.reach_settings is not None) + 2 * (self.smoothing_settings is not None) + bool(self.sign_band) \
+            + 4 * self._pull_inputs
         if missing or len(rt_inputs) != n_own + len(self._static_names):
             raise MetadataError(f"{path.name}: graph inputs {sorted(rt_inputs)} do not match the static encoder's "
-                                f"outputs {self._static_names} and metadata 'reach' {meta.reach}, 'smoothing' {meta.smoothing} "
-                                "(files from different exports?)")
+                                f"outputs {self._static_names} and metadata 'reach' {meta.reach}, 'smoothing' {meta.smoothing}, "
+                                f"'pulls' {meta.pulls} (files from different exports?)")
         self._pos_shape, self._rot_shape = (W, S, 3), (W, S, 4)
         # preallocated: what a tick asks for (with the reach in the graph, the network's pose is its own output)
         self._local_only = [OUT_LOCAL] if self.reach_settings is None else [OUT_NETWORK_LOCAL]
@@ -268,6 +282,8 @@ class OnnxPoseEngine:
         self._b_prev = self._identity.copy()
         self._b_alpha = self._alpha_off.copy()
         self._b_anchor = self._no_anchor.copy()
+        self._b_steady_from, self._b_steady_w = np.tile([1.0, 0.0, 0.0, 0.0], (J, 1)), np.ones(J)  # 1: none
+        self._b_hold_pose, self._b_hold_w = np.tile([1.0, 0.0, 0.0, 0.0], (J, 1)), np.zeros(J)  # 0: none
         self._filtering = False  # _b_prev holds the filter's last output (else: start afresh)
         self._tick_local: _BoundRun | None = None
         self._tick_both: _BoundRun | None = None
@@ -298,6 +314,9 @@ class OnnxPoseEngine:
             self._feed[IN_SMOOTH_PREV] = self._identity
             self._feed[IN_SMOOTH_ALPHA] = self._alpha_off
         self._set_filter(None)
+        if self._pull_inputs:  # none, for every call but a tick's that asks for them
+            self._feed.update({IN_STEADY_FROM: self._b_steady_from, IN_STEADY_WEIGHT: self._b_steady_w,
+                               IN_HOLD_POSE: self._b_hold_pose, IN_HOLD_WEIGHT: self._b_hold_w})
         if self.sign_band:
             self._b_anchor[:] = self._no_anchor
             self._feed[IN_SIGN_REF] = self._b_anchor  # (the other calls start from the tick's anchor too)
@@ -376,19 +395,34 @@ class OnnxPoseEngine:
         self._prev = local = _aligned(local.astype(np.float64), self._prev)
         return local
 
-    def infer_reach(self, sparse_pos: np.ndarray, sparse_rot: np.ndarray,
-                    reach_weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def infer_reach(self, sparse_pos: np.ndarray, sparse_rot: np.ndarray, reach_weight: np.ndarray,
+                    steady: tuple[np.ndarray, np.ndarray] | None = None,
+                    hold: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """With the reach step in the graph (``reach_settings`` not None): the network's local
         rotations (J, 4) and the reached ones, the limbs and head of the sensors eased by
-        ``reach_weight`` (6,) onto the window's last frame (``ReachStep.solve``): one session.run."""
+        ``reach_weight`` (6,) onto the window's last frame (``ReachStep.solve``): one session.run.
+
+        With the pulls in the graph (``pulls_in_graph``), the reach from the network's pose steadied
+        (``steady``: the pose to steady from (J, 4) and each joint's weight (J,), 1: the network's) and then
+        held (``hold``: the calibration pose (J, 4) and each joint's weight (J,), 0: none), as
+        ``TrackingState.steady`` and ``CalibrationHold.apply`` change it; None: not changed."""
         if self.reach_settings is None:
             raise RuntimeError(f"{self.path.name}: this model's tick graph has no reach step (re-export it)")
+        if (steady is not None or hold is not None) and not self.pulls_in_graph:
+            raise RuntimeError(f"{self.path.name}: this model's tick graph has no steadying or hold (format "
+                               f"{self.metadata.format_version}; re-export it)")
         self._tick_window(sparse_pos, sparse_rot)
         np.copyto(self._b_weight, self._weights(reach_weight))
         try:
+            if steady is not None:
+                self._pull_in(self._b_steady_from, self._b_steady_w, steady, "steady")
+            if hold is not None:
+                self._pull_in(self._b_hold_pose, self._b_hold_w, hold, "hold")
             net, reached = self._run_tick(self._tick_both)
         finally:
             self._b_weight[:] = 0.0  # the network's pose, for infer
+            self._b_steady_w[:] = 1.0  # no pulls, for the next call
+            self._b_hold_w[:] = 0.0
         self._prev = net = _aligned(net.astype(np.float64), self._prev)
         self._prev_reached = reached = _aligned(reached.astype(np.float64), self._prev_reached)
         return net, reached
@@ -432,6 +466,15 @@ class OnnxPoseEngine:
         self._filtering = last is not None
         np.copyto(self._b_prev, self._identity if last is None else last)
         np.copyto(self._b_alpha, self._alpha_on if self._filtering else self._alpha_off)
+
+    def _pull_in(self, pose_buf: np.ndarray, weight_buf: np.ndarray, pull: tuple[np.ndarray, np.ndarray],
+                 what: str) -> None:
+        pose, weight = (np.asarray(a, dtype=np.float64) for a in pull)
+        if pose.shape != pose_buf.shape or weight.shape != weight_buf.shape:
+            raise ValueError(f"{what}: expected shapes {pose_buf.shape} and {weight_buf.shape}, found {pose.shape} "
+                             f"and {weight.shape}")
+        np.copyto(pose_buf, pose)
+        np.copyto(weight_buf, weight)
 
     @staticmethod
     def _weights(w: np.ndarray) -> np.ndarray:

@@ -75,6 +75,13 @@ class CalibrationHold:
             self._weight = max(min(self._weight, target), self._weight - 1.0 / self.let_go_frames, 0.0)
         return self._weight
 
+    def joint_weights(self) -> np.ndarray:
+        """Each joint's share of the calibration pose now (J,): the weight on the torso's, 0 elsewhere
+        (what :meth:`apply` does, for a tick graph that does it itself)."""
+        w = np.zeros(len(self.rest_local))
+        w[HELD] = self._weight
+        return w
+
     def apply(self, local: np.ndarray) -> np.ndarray:
         """The engine's rotations (J, 4), the torso's taken ``weight`` of the way to the calibration pose."""
         w = self._weight

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tracker_daemon.kinematics import quat
-from tracker_daemon.kinematics.skeleton import JOINT_INDEX, LIMB_CHAINS
+from tracker_daemon.kinematics.skeleton import JOINT_INDEX, LIMB_CHAINS, N_JOINTS
 from tracker_daemon.tracking.gate import GateLimits, PlausibilityGate
 from tracker_daemon.tracking.predict import carried_on
 from tracker_daemon.tracking.sensors import (
@@ -220,23 +220,36 @@ class TrackingState:
         (held, lost, missing, fading back in) low-passed towards ``last_local`` (the last
         good frame's), ``lost_smoothing`` per frame. When the sensor is tracking again the
         low-pass is let go over ``steady_release_frames``, not at once: its lag would jump."""
+        w = self.steady_weights(last_local)
+        return local if w is None else self.apply_steady(local, last_local, w)
+
+    def steady_weights(self, last_local: np.ndarray | None) -> np.ndarray | None:
+        """:meth:`steady`'s tick without the pose (for a tick graph that steadies it itself): the weights
+        one tick further, and each joint's (J,) as :meth:`apply_steady` takes them (1: the engine's
+        rotation), or None where steady returns the pose as it is."""
         all_ok = all(s == OK for s in self.states)
         if all_ok and self._steady_idle and self.lost_smoothing <= 1.0:
-            return local  # (every weight stays 1: min(1 + step, 1), step >= 0)
+            return None  # (every weight stays 1: min(1 + step, 1), step >= 0)
         tracking = np.array([s == OK for s in self.states])
         step = (1.0 - self.lost_smoothing) / max(self.steady_release_frames, 1)
         self._steady_w = np.where(tracking, np.minimum(self._steady_w + step, 1.0), self.lost_smoothing)
         self._steady_idle = all_ok and bool(np.all(self._steady_w >= 1.0))
         if last_local is None or self.lost_smoothing >= 1.0:
-            return local
-        w = self._steady_w[_STEADIED_SENSOR]
-        pulled = w < 1.0
+            return None
+        w = np.ones(N_JOINTS)
+        w[_STEADIED_ROWS] = self._steady_w[_STEADIED_SENSOR]
+        return w
+
+    @staticmethod
+    def apply_steady(local: np.ndarray, last_local: np.ndarray, weight: np.ndarray) -> np.ndarray:
+        """``local`` with each joint slerped from ``last_local`` by its ``weight`` (J,) (1: as it is); every
+        pulled row in one slerp (row by row the same floats as one per sensor)."""
+        pulled = weight < 1.0
         if not pulled.any():
             return local
-        # every steadied row in one slerp (row by row the same floats as one slerp per sensor)
-        idx = _STEADIED_ROWS[pulled]
+        idx = np.flatnonzero(pulled)
         out = local.copy()
-        out[idx] = quat.slerp(last_local[idx], local[idx], w[pulled])
+        out[idx] = quat.slerp(last_local[idx], local[idx], weight[idx])
         return out
 
     # -- fades (offset decay, speed-limited)
