@@ -7,9 +7,10 @@ exported alone (``sparseposer-export --reach-graph``), ships with the runtime as
 ``tracker_daemon/assets/reach.onnx``: it takes no weights, only the skeleton as an input, so one
 file serves every user and every model.
 
-The daemon runs it too, for the ticks whose reach the engine's graph cannot serve: where the tracking
-state or the calibration hold changed the network's pose, it reaches from the changed pose through this
-graph (``Daemon.reach_after``; ~0.4 ms where numpy's step costs ~2).
+The daemon runs it too, for the ticks whose reach the engine's graph cannot serve: with a tick graph older
+than format 6 (which steadies and holds the pose itself), where the tracking state or the calibration hold
+changed the network's pose, and where the network's pose had rows replaced, it reaches from the changed pose
+through this graph (``Daemon.reach_after``; ~0.4 ms where numpy's step costs ~2).
 
 The file says which settings it solves with (metadata ``reach``, ``ReachStep.settings()``); the
 daemon hands it the solve only when they are its own, as for the tick graph (``engines/base.py``).
