@@ -184,13 +184,19 @@ def pull_parity(session, pos: np.ndarray, rot: np.ndarray, offsets: np.ndarray, 
                 q = np.array(q)
                 q[HELD] = rest[HELD] if hw[HELD][0] >= 1.0 else quat.slerp(q[HELD], rest[HELD], hw[HELD])
             want = step.solve(q, pos[i][-1, 0], pos[i][-1], rot[i][-1], feed[mm.IN_REACH_WEIGHT])
-            got = quat.normalize(got.astype(float))
-            root = pos[i][-1, 0]
-            pg = fk.forward_kinematics(got, root, o, PARENTS)[0]
-            pw = fk.forward_kinematics(want, root, o, PARENTS)[0]
-            worst_mm = max(worst_mm, float(np.linalg.norm(pg - pw, axis=-1).max()) * 1000.0)
-            worst_deg = max(worst_deg, float(np.degrees(quat.angle_between(got, want)).max()))
+            mm_, deg = _pose_error(got, want, pos[i][-1, 0], o)
+            worst_mm, worst_deg = max(worst_mm, mm_), max(worst_deg, deg)
     return {"pull_mm": worst_mm, "pull_deg": worst_deg}
+
+
+def _pose_error(got: np.ndarray, want: np.ndarray, root: np.ndarray, offsets: np.ndarray) -> tuple[float, float]:
+    """The graph's pose (normalised here) against numpy's: the worst joint position (mm, FK from ``root``)
+    and local rotation (degrees)."""
+    got = quat.normalize(got.astype(float))
+    pg = fk.forward_kinematics(got, root, offsets, PARENTS)[0]
+    pw = fk.forward_kinematics(want, root, offsets, PARENTS)[0]
+    return (float(np.linalg.norm(pg - pw, axis=-1).max()) * 1000.0,
+            float(np.degrees(quat.angle_between(got, want)).max()))
 
 
 def _smoothing_off() -> dict[str, np.ndarray]:
@@ -253,10 +259,6 @@ def reach_parity(session, pos: np.ndarray, rot: np.ndarray, offsets: np.ndarray,
                 continue
             net = quat.normalize(net.astype(float))
             want = step.solve(net, pos[i][-1, 0], pos[i][-1], rot[i][-1], wv)
-            got = quat.normalize(got.astype(float))
-            root = pos[i][-1, 0]
-            pg = fk.forward_kinematics(got, root, o, PARENTS)[0]
-            pw = fk.forward_kinematics(want, root, o, PARENTS)[0]
-            worst_mm = max(worst_mm, float(np.linalg.norm(pg - pw, axis=-1).max()) * 1000.0)
-            worst_deg = max(worst_deg, float(np.degrees(quat.angle_between(got, want)).max()))
+            mm_, deg = _pose_error(got, want, pos[i][-1, 0], o)
+            worst_mm, worst_deg = max(worst_mm, mm_), max(worst_deg, deg)
     return {"reach_mm": worst_mm, "reach_deg": worst_deg}
