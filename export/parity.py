@@ -153,7 +153,7 @@ def pull_parity(session, pos: np.ndarray, rot: np.ndarray, offsets: np.ndarray, 
     ``TrackingState.apply_steady`` and ``CalibrationHold.apply`` on the graph's own network pose, normalised,
     then ``ReachStep.solve``: the worst joint position (mm) and local rotation (deg), over random
     weights (steady only, hold only, both; a hold weight of 1 too)."""
-    from tracker_daemon.tracking.calibration_hold import HELD
+    from tracker_daemon.tracking.calibration_hold import HELD, held_pose
     from tracker_daemon.tracking.state import TrackingState
 
     rng = np.random.default_rng(1)
@@ -179,10 +179,7 @@ def pull_parity(session, pos: np.ndarray, rot: np.ndarray, offsets: np.ndarray, 
             got, net = session.run([mm.OUT_LOCAL, mm.OUT_NETWORK_LOCAL], feed)
             q = net.astype(float)
             q = q / np.sqrt(np.add.reduce(q * q, axis=-1))[:, None]  # (Daemon._clean_local)
-            q = TrackingState.apply_steady(q, last, sw)
-            if hw.max() > 0:
-                q = np.array(q)
-                q[HELD] = rest[HELD] if hw[HELD][0] >= 1.0 else quat.slerp(q[HELD], rest[HELD], hw[HELD])
+            q = held_pose(TrackingState.apply_steady(q, last, sw), rest, hw[HELD][0])
             want = step.solve(q, pos[i][-1, 0], pos[i][-1], rot[i][-1], feed[mm.IN_REACH_WEIGHT])
             mm_, deg = _pose_error(got, want, pos[i][-1, 0], o)
             worst_mm, worst_deg = max(worst_mm, mm_), max(worst_deg, deg)

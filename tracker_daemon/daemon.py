@@ -266,29 +266,30 @@ class Daemon:
             local, intact = self._clean_local(local)
         if local is not None:
             try:
-                if pulled and intact and _unit_rows(reached):
-                    # the graph reached from the pose it steadied and held itself
-                    local = reached / np.linalg.norm(reached, axis=-1, keepdims=True)
-                    self.reach_graph_ticks += 1
-                    self.pulled_ticks += 1
+                if pulled:  # the graph steadied and held the pose itself: its reach serves, unless rows were mended
+                    serves = intact and _unit_rows(reached)
+                    steadied = local
+                    if not serves:  # then the same steps here, and the reach from their pose
+                        if steady_w is not None:
+                            steadied = self.tracking.apply_steady(local, self._last_local, steady_w)
+                        if held:
+                            steadied = self.hold.apply(steadied)
                 else:
-                    if pulled:  # (its answer unusable: the network's pose had rows replaced) the same steps here
-                        steadied = local if steady_w is None else \
-                            self.tracking.apply_steady(local, self._last_local, steady_w)
-                    else:
-                        steadied = self.tracking.steady(local, self._last_local)
+                    steadied = self.tracking.steady(local, self._last_local)
                     if held:
                         steadied = self.hold.apply(steadied)
-                    if self.reach is None:
-                        local = steadied
-                    elif not pulled and reached is not None and intact and \
-                            (steadied is local or np.array_equal(steadied, local)) and _unit_rows(reached):
-                        # the graph reached from the network's pose itself: right whenever steady left it as it
-                        # was (every sensor tracking and let go); otherwise the reach from the steadied one
-                        local = reached / np.linalg.norm(reached, axis=-1, keepdims=True)
-                        self.reach_graph_ticks += 1
-                    else:  # hands, feet and head exactly where their devices are
-                        local = self._reach_from(steadied, fed_p, fed_q, weight)
+                    # the graph reached from the network's pose itself: right whenever steady left it as it was
+                    # (every sensor tracking and let go)
+                    serves = reached is not None and intact and \
+                        (steadied is local or np.array_equal(steadied, local)) and _unit_rows(reached)
+                if self.reach is None:
+                    local = steadied
+                elif serves:
+                    local = reached / np.linalg.norm(reached, axis=-1, keepdims=True)
+                    self.reach_graph_ticks += 1
+                    self.pulled_ticks += pulled
+                else:  # hands, feet and head exactly where their devices are, from the steadied pose
+                    local = self._reach_from(steadied, fed_p, fed_q, weight)
             except Exception as e:  # the body must not stop on a numerical corner case: the last good pose
                 self._report_bad("post", f"the reach step failed ({type(e).__name__}: {e}); holding the last pose")
                 local = None

@@ -177,27 +177,25 @@ class ReplayBackend:
         """Where the log's clock stands now (real-time mode)."""
         return self._first_t + (self.clock() - self._t0_wall) * self.speed
 
-    def _peek(self) -> FrameSample | None:
-        """The next frame not yet answered (decoded now if prefetch has not), or None at the log's end."""
-        if not self._ahead and not self._exhausted:
+    def _decode_ahead(self, n: int) -> None:
+        """Frames decoded until ``n`` wait unanswered, or the log has none left."""
+        while len(self._ahead) < n and not self._exhausted:
             f = self._pull()
             if f is None:
                 self._exhausted = True
             else:
                 self._ahead.append(f)
+
+    def _peek(self) -> FrameSample | None:
+        """The next frame not yet answered (decoded now if prefetch has not), or None at the log's end."""
+        self._decode_ahead(1)
         return self._ahead[0] if self._ahead else None
 
     def prefetch(self) -> None:
         """Decode ahead what the next poll will look at (between ticks: the daemon calls it after its send).
         The frames answered are the same with or without it."""
-        if not self._opened or self._ended:
-            return
-        while len(self._ahead) < AHEAD and not self._exhausted:
-            f = self._pull()
-            if f is None:
-                self._exhausted = True
-            else:
-                self._ahead.append(f)
+        if self._opened and not self._ended:
+            self._decode_ahead(AHEAD)
 
     def poll(self) -> FrameSample | None:
         if not self._opened:

@@ -84,10 +84,15 @@ class CalibrationHold:
 
     def apply(self, local: np.ndarray) -> np.ndarray:
         """The engine's rotations (J, 4), the torso's taken ``weight`` of the way to the calibration pose."""
-        w = self._weight
-        if w <= 0.0:
-            return local
-        out = np.array(local, dtype=float)
-        out[HELD] = self.rest_local[HELD] if w >= 1.0 else quat.slerp(out[HELD], self.rest_local[HELD],
-                                                                       np.full(len(HELD), w))
-        return out
+        return held_pose(local, self.rest_local, self._weight)
+
+
+def held_pose(local: np.ndarray, rest_local: np.ndarray, weight: float) -> np.ndarray:
+    """``local`` (J, 4) with the torso's rotations (``HELD``) taken ``weight`` of the way to ``rest_local``'s
+    (0: ``local`` itself; 1 or more: the rest rotations)."""
+    if weight <= 0.0:
+        return local
+    out = np.array(local, dtype=float)
+    out[HELD] = rest_local[HELD] if weight >= 1.0 else quat.slerp(out[HELD], rest_local[HELD],
+                                                                  np.full(len(HELD), weight))
+    return out
