@@ -182,11 +182,10 @@ def assign_roles(devices: dict[str, DevicePose], overrides: dict[str, str] | Non
     need_hips = Role.HIPS not in roles
     n_need = len(need_feet) + int(need_hips)
     h = max(hmd.position[1], 0.5)
+    low = [d for d in trackers if d.position[1] < LOW_BELOW * h]  # (the feet come from these)
     if len(trackers) < n_need:
-        have = trackers
-        low = [d for d in have if d.position[1] < LOW_BELOW * h]
         missing = []
-        if need_hips and not [d for d in have if d.position[1] >= LOW_BELOW * h]:
+        if need_hips and len(low) == len(trackers):
             missing.append(Role.HIPS)
         n_feet_missing = max(0, len(need_feet) - len(low))
         if n_feet_missing == 1 and len(need_feet) == 2 and low:
@@ -195,15 +194,14 @@ def assign_roles(devices: dict[str, DevicePose], overrides: dict[str, str] | Non
             missing.extend(need_feet[len(need_feet) - n_feet_missing:])
         if not missing:
             missing = ([Role.HIPS] if need_hips else []) + need_feet
-        raise _missing(missing, f"found {len(trackers)} of {n_need} trackers: {_fmt_devices(have)}")
+        raise _missing(missing, f"found {len(trackers)} of {n_need} trackers: {_fmt_devices(trackers)}")
 
     def off_axis(d: DevicePose) -> float:  # horizontal distance from the headset's vertical line
         return float(np.linalg.norm((d.position - hmd.position)[[0, 2]]))
 
     # The feet: of the trackers low down (below 0.3 h), those within a step of the body (not a spare
     # lying in the room), and of those the lowest on each side of it (not a shin or knee tracker).
-    floor = [d for d in trackers if d.position[1] < LOW_BELOW * h]
-    floor = [d for d in floor if off_axis(d) < FOOT_REACH_M] or sorted(floor, key=off_axis)
+    floor = [d for d in low if off_axis(d) < FOOT_REACH_M] or sorted(low, key=off_axis)
     sides = ([d for d in floor if side(d) > 0], [d for d in floor if side(d) <= 0])
     if len(need_feet) == 2 and all(sides):
         feet = [min(sides[0], key=lambda d: d.position[1]), min(sides[1], key=lambda d: d.position[1])]

@@ -408,6 +408,7 @@ class _Mark:
     frames: int
     crc: int = 0
     size: int = 0
+    z: Any = None  # the compressor as it was there (a sync point's; gzip only)
 
 
 class PoseLogWriter:
@@ -446,7 +447,6 @@ class PoseLogWriter:
         self.tmp = self._out.tmp
         self._raw = self._out.file
         self._mark: _Mark | None = None  # the last sync point (flush_s only)
-        self._mark_z: Any = None  # the compressor as it was there
         self._pending: list[bytes] = []  # the lines written since
         h = dict(header) if header else make_header()
         h["format"], h["version"] = FORMAT, VERSION
@@ -503,9 +503,8 @@ class PoseLogWriter:
         if self._z is not None:
             self._buf += self._z.flush(zlib.Z_SYNC_FLUSH)
         self._drain()
-        self._mark = _Mark(self._raw.tell(), self.frames_written, self._crc, self._size)
-        if self._z is not None:
-            self._mark_z = self._z.copy()
+        self._mark = _Mark(self._raw.tell(), self.frames_written, self._crc, self._size,
+                           self._z.copy() if self._z is not None else None)
         self._pending.clear()
         self._next_flush = time.monotonic() + (self.flush_s or 0.0)
 
@@ -525,8 +524,7 @@ class PoseLogWriter:
                             self._buf += struct.pack("<II", self._crc, self._size & 0xFFFFFFFF)
                         self._drain()
                     except OSError:
-                        if self._mark is None:
-                            raise
+                        pass  # (_drain keeps it in self.error: below)
                 if self.error is not None:
                     if self._mark is None:
                         raise self.error
@@ -545,7 +543,7 @@ class PoseLogWriter:
         marks = [self._mark]
         self._raw.truncate(self._mark.offset)
         self._raw.seek(self._mark.offset)
-        z = self._mark_z
+        z = self._mark.z
         self._buf.clear()
         for line in self._pending:
             m = marks[-1]
